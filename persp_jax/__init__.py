@@ -1,0 +1,35 @@
+"""persp_jax: differentiable perspective transforms in JAX.
+
+Closed-form homographies from four corner points (Sitkarev's note, Heckbert's composition),
+image warping through them, and photometric corner refinement with optimistix. Conventions:
+points are `(..., N, 2)` as `(x, y)`; homographies are `(..., 3, 3)` column-vector matrices mapping
+source to destination; images are `(..., H, W)` or `(..., H, W, C)` with integer pixel centres.
+"""
+
+from .synthesis import adjugate as adjugate
+from .synthesis import check_quad as check_quad
+from .synthesis import get_perspective_transform as get_perspective_transform
+from .synthesis import is_convex as is_convex
+from .synthesis import is_degenerate as is_degenerate
+from .synthesis import paper_coefficients as paper_coefficients
+from .synthesis import paper_matrix as paper_matrix
+from .synthesis import quad_to_quad as quad_to_quad
+from .synthesis import quad_to_square as quad_to_square
+from .synthesis import square_to_quad as square_to_quad
+from .synthesis import transform_points as transform_points
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "adjugate",
+    "check_quad",
+    "get_perspective_transform",
+    "is_convex",
+    "is_degenerate",
+    "paper_coefficients",
+    "paper_matrix",
+    "quad_to_quad",
+    "quad_to_square",
+    "square_to_quad",
+    "transform_points",
+]

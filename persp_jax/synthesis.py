@@ -1,0 +1,466 @@
+"""Closed-form synthesis of perspective transforms from four corner points.
+
+This is the method of Sitkarev's note (`shared/seed`), in the column-vector convention of OpenCV and
+kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector matrix is
+`T = Hᵀ`, so its coefficient `a_ij` is `H[j-1, i-1]` (see `paper_matrix`).
+
+Corners are ordered as the images of the unit square `(0,0), (1,0), (1,1), (0,1)`: top-left,
+top-right, bottom-right, bottom-left.
+
+Numerics. Every corner set is centred and scaled (by a power of two, so the scaling is exact)
+before the closed form is evaluated, and the result is mapped back. In float32 this keeps the
+matrix close to the float32 rounding of the exact matrix even for small quads far from the origin.
+Returned matrices are scaled so that `H[2, 2] = 1`; where the exact `H[2, 2]` is zero (or too small
+to divide by), they are scaled so that their largest entry is 1 instead, and stay finite.
+
+Degenerate quads (three corners collinear within `64·eps` of the quad's squared size, repeated
+corners, NaN or Inf) have no homography: for them every function here returns the zero matrix,
+which is finite, cannot be mistaken for a transform, and has zero gradient. `is_degenerate` tells
+which inputs those are; `check_quad` raises a readable error for them outside `jit`.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jaxtyping import ArrayLike, Bool, Float
+
+from ._checks import (
+    as_matrix3,
+    as_points,
+    broadcast_batch,
+    check_choice,
+    compute_dtype,
+    widened_call,
+)
+
+__all__ = [
+    "adjugate",
+    "check_quad",
+    "get_perspective_transform",
+    "is_convex",
+    "is_degenerate",
+    "paper_coefficients",
+    "paper_matrix",
+    "quad_to_quad",
+    "quad_to_square",
+    "square_to_quad",
+    "transform_points",
+]
+
+# Relative to the squared size of the quad, the doubled triangle area below which three corners are
+# taken as collinear, in units of the compute dtype's machine epsilon.
+_COLLINEAR_EPS_FACTOR = 64.0
+
+# The square centred at the origin that stands in for a degenerate quad, so that the arithmetic
+# downstream (and its gradient) stays finite.
+_SAFE_QUAD = ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5))
+
+
+# ---------------------------------------------------------------------------------------------
+# Small 3x3 algebra, on matrices held as nested tuples of `(...)` arrays. Written out entry by
+# entry, XLA fuses a whole synthesis into one elementwise loop; batched `(..., 3, 3)` matmuls and
+# stacks would each be a separate, much slower, pass over memory.
+# ---------------------------------------------------------------------------------------------
+
+Mat3 = tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], tuple[Array, Array, Array]]
+
+
+def _unstack(m: Array) -> Mat3:
+    return tuple(tuple(m[..., i, j] for j in range(3)) for i in range(3))  # type: ignore[return-value]
+
+
+def _stack(m: Mat3) -> Array:
+    return jnp.stack([jnp.stack(row, axis=-1) for row in m], axis=-2)
+
+
+def _adj(m: Mat3) -> Mat3:
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return (
+        (e * i - f * h, c * h - b * i, b * f - c * e),
+        (f * g - d * i, a * i - c * g, c * d - a * f),
+        (d * h - e * g, b * g - a * h, a * e - b * d),
+    )
+
+
+def _matmul(p: Mat3, q: Mat3) -> Mat3:
+    return tuple(
+        tuple(p[i][0] * q[0][j] + p[i][1] * q[1][j] + p[i][2] * q[2][j] for j in range(3))
+        for i in range(3)
+    )  # type: ignore[return-value]
+
+
+def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+    """The adjugate (transposed cofactor matrix) of 3×3 matrices.
+
+    `adj(M) @ M = det(M) · I`, so for a homography `adj(H)` is its inverse up to scale (paper eq.
+    (2)) and exists even when `det(H) = 0`. Explicit cofactors: much faster than a batched
+    `jnp.linalg.inv`, and smooth everywhere.
+
+    **Arguments:** `matrix`, shape `(..., 3, 3)`, any float dtype (float16/bfloat16 are computed in
+    float32; integers are promoted).
+
+    **Returns:** shape `(..., 3, 3)`, the input's float dtype.
+    """
+    m = as_matrix3(matrix, "matrix")
+    dtype, out_dtype = compute_dtype(m.dtype)
+    return _stack(_adj(_unstack(m.astype(dtype)))).astype(out_dtype)
+
+
+def _normalise_scale(m: Mat3) -> Mat3:
+    """Scale so that `H[2, 2] = 1`, or so the largest entry is 1 where `H[2, 2]` is (nearly) 0."""
+    h22 = m[2][2]
+    largest = functools.reduce(jnp.maximum, [jnp.abs(v) for row in m for v in row])
+    finfo = jnp.finfo(h22.dtype)
+    usable = jnp.abs(h22) > finfo.eps * largest
+    # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
+    divisor = jnp.where(usable, h22, jnp.where(largest > finfo.tiny, largest, 1.0))
+    inverse = 1.0 / divisor
+    return tuple(tuple(v * inverse for v in row) for row in m)  # type: ignore[return-value]
+
+
+# ---------------------------------------------------------------------------------------------
+# Conditioning and degeneracy
+# ---------------------------------------------------------------------------------------------
+
+
+Quad = tuple[tuple[Array, Array], ...]  # four corners, each (x, y) of shape (...)
+
+
+class _Conditioned:
+    """A quad centred and scaled by a power of two, plus whether it is degenerate.
+
+    `points = (quad - centre) / scale`, corner by corner, with degenerate quads replaced by a safe
+    square so the closed form downstream stays finite (the caller zeroes their result).
+    """
+
+    def __init__(self, quad: Array, eps: float):
+        corners = [(quad[..., k, 0], quad[..., k, 1]) for k in range(4)]
+        finite = jnp.all(jnp.isfinite(quad), axis=(-2, -1))
+        corners = [tuple(jnp.where(jnp.isfinite(c), c, 0.0) for c in xy) for xy in corners]
+        # The homography does not depend on the conditioning, so it carries no gradient.
+        cx = jax.lax.stop_gradient(sum(x for x, _ in corners) / 4)
+        cy = jax.lax.stop_gradient(sum(y for _, y in corners) / 4)
+        spread = jax.lax.stop_gradient(
+            functools.reduce(jnp.maximum, [jnp.maximum(jnp.abs(x - cx), jnp.abs(y - cy))
+                                           for x, y in corners])
+        )
+        scale = _power_of_two_below(jnp.where(spread > 0, spread, 1.0))
+        inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
+        points = [((x - cx) * inv_scale, (y - cy) * inv_scale) for x, y in corners]
+        area = functools.reduce(jnp.minimum, [jnp.abs(t) for t in _doubled_triangle_areas(points)])
+        bad = ~finite | (spread <= 0) | (area <= _COLLINEAR_EPS_FACTOR * eps)
+        self.points: Quad = tuple(
+            (jnp.where(bad, sx, x), jnp.where(bad, sy, y))
+            for (x, y), (sx, sy) in zip(points, _SAFE_QUAD, strict=True)
+        )
+        self.centre = (cx, cy)
+        self.scale = scale
+        self.inv_scale = inv_scale
+        self.degenerate = bad
+
+
+def _power_of_two_below(x: Array) -> Array:
+    """The largest power of two `<= x`, for positive normal `x`: the exponent bits of `x` alone."""
+    bits = {jnp.dtype(jnp.float32): jnp.uint32, jnp.dtype(jnp.float64): jnp.uint64}[x.dtype]
+    exponent_mask = {jnp.uint32: 0x7F800000, jnp.uint64: 0x7FF0000000000000}[bits]
+    as_int = jax.lax.bitcast_convert_type(x, bits)
+    return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
+
+
+def _doubled_triangle_areas(quad) -> list[Array]:
+    """Signed doubled areas of the triangles (0,1,2), (1,2,3), (2,3,0), (3,0,1)."""
+    areas = []
+    for k in range(4):
+        (ax, ay), (bx, by), (cx, cy) = quad[k], quad[(k + 1) % 4], quad[(k + 2) % 4]
+        areas.append((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
+    return areas
+
+
+def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
+    q = as_points(quad, name, 4)
+    dtype, out_dtype = compute_dtype(q.dtype)
+    return q.astype(dtype), out_dtype
+
+
+def is_degenerate(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+    """Whether a quad has no homography: three corners (numerically) collinear, or NaN/Inf.
+
+    A quad is degenerate when, after centring and scaling it to unit size, one of the four
+    triangles formed by three of its corners has doubled area at most `64·eps` of the compute
+    dtype (float32: about 7.6e-6), or any coordinate is not finite. Repeated corners are a special
+    case of collinear ones. Works under `jit` and `vmap`.
+
+    **Arguments:** `quad`, shape `(..., 4, 2)`.
+
+    **Returns:** a bool array of shape `(...)`.
+    """
+    q, _ = _prepare_quad(quad, "quad")
+    eps = float(jnp.finfo(q.dtype).eps)
+    return widened_call(lambda q: _Conditioned(q, eps).degenerate, q)
+
+
+def is_convex(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+    """Whether a non-degenerate quad is convex (all four corner turns have the same sign).
+
+    Non-convex and self-intersecting ("bow-tie") quads still define a homography, and every
+    function here returns it, as OpenCV and kornia do; but the map sends part of the unit square
+    through the line at infinity, which is rarely what a user meant.
+
+    **Arguments:** `quad`, shape `(..., 4, 2)`. **Returns:** bool, shape `(...)`; False for
+    degenerate quads.
+    """
+    q, _ = _prepare_quad(quad, "quad")
+    eps = float(jnp.finfo(q.dtype).eps)
+
+    def convex(q):
+        cond = _Conditioned(q, eps)
+        areas = _doubled_triangle_areas(cond.points)
+        positive = functools.reduce(jnp.logical_and, [t > 0 for t in areas])
+        negative = functools.reduce(jnp.logical_and, [t < 0 for t in areas])
+        return (positive | negative) & ~cond.degenerate
+
+    return widened_call(convex, q)
+
+
+def check_quad(quad: Float[ArrayLike, "*batch 4 2"], name: str = "quad") -> None:
+    """Raise `ValueError` naming the first degenerate quad in `quad`; do nothing otherwise.
+
+    An eager helper for notebooks and scripts (it reads values, so it cannot run under `jit`; use
+    `is_degenerate` there).
+    """
+    q = np.asarray(quad)
+    bad = np.asarray(is_degenerate(q))
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else ()
+        corners = q[index] if index else q
+        why = ("has a NaN or Inf corner" if not np.all(np.isfinite(corners))
+               else "has three (nearly) collinear or repeated corners")
+        where = f" at batch index {index}" if index else ""
+        raise ValueError(
+            f"`{name}`{where} {why}, so no homography exists: {np.round(corners, 4).tolist()}"
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# The closed form (paper §4.1)
+# ---------------------------------------------------------------------------------------------
+
+
+def _unit_square_to_quad(q: Quad) -> Mat3:
+    """Paper §4.1 for a non-degenerate quad, multiplied through by the denominator `den`.
+
+    The paper's `a_ij` are these entries divided by `den = b4 c5 - b5 c4`; a homography does not
+    change when scaled, and leaving the division to the one normalisation at the very end keeps
+    the whole synthesis division-free, so XLA fuses it into a single pass over the batch.
+    """
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = q
+    b1, b2, b3, b4, b5 = x1 - x0, x2 - x0, x3 - x0, x1 - x2, x3 - x2
+    c1, c2, c3, c4, c5 = y1 - y0, y2 - y0, y3 - y0, y1 - y2, y3 - y2
+    d1 = b2 - b1 - b3
+    d2 = c2 - c1 - c3
+    den = b4 * c5 - b5 * c4  # non-zero: corners 1, 2, 3 are not collinear in a conditioned quad
+    a13 = c5 * d1 - b5 * d2
+    a23 = b4 * d2 - c4 * d1
+    a11 = b1 * den + a13 * x1
+    a12 = c1 * den + a13 * y1
+    a21 = b3 * den + a23 * x3
+    a22 = c3 * den + a23 * y3
+    return (a11, a21, x0 * den), (a12, a22, y0 * den), (a13, a23, den)
+
+
+def _denormalise(m: Mat3, src: _Conditioned | None, dst: _Conditioned | None) -> Mat3:
+    """`N_dst⁻¹ · m · N_src` for the conditioning maps `N(p) = (p - centre) / scale`."""
+    if dst is not None:
+        s, (cx, cy) = dst.scale, dst.centre
+        m = (
+            tuple(s * a + cx * w for a, w in zip(m[0], m[2], strict=True)),
+            tuple(s * a + cy * w for a, w in zip(m[1], m[2], strict=True)),
+            m[2],
+        )
+    if src is not None:
+        inv, (cx, cy) = src.inv_scale, src.centre
+        m = tuple((r0 * inv, r1 * inv, r2 - (r0 * inv) * cx - (r1 * inv) * cy) for r0, r1, r2 in m)
+    return m  # type: ignore[return-value]
+
+
+def _finish(m: Mat3, degenerate: Array) -> Array:
+    # zero entry by entry: a where on the stacked matrix would recompute the flag for every entry
+    m = _normalise_scale(m)
+    return _stack(tuple(tuple(jnp.where(degenerate, 0.0, v) for v in row) for row in m))
+
+
+def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+    """The homography taking the unit square `(0,0),(1,0),(1,1),(0,1)` to `quad` (paper §4.1).
+
+    Closed form, no linear solve. A parallelogram gives `H[2, 0] = H[2, 1] = 0` (an affine map)
+    through the same formula.
+
+    **Arguments:** `quad`, shape `(..., 4, 2)`: the images of the square's corners, as `(x, y)`.
+    float32/float64 are kept; float16/bfloat16 are computed in float32 and returned as given;
+    integers are promoted to the default float dtype.
+
+    **Returns:** `H`, shape `(..., 3, 3)`, with `H[2, 2] = 1`. The zero matrix where `quad` is
+    degenerate (`is_degenerate`).
+    """
+    q, out_dtype = _prepare_quad(quad, "quad")
+    eps = float(jnp.finfo(q.dtype).eps)
+
+    def synthesise(q):
+        cond = _Conditioned(q, eps)
+        return _finish(_denormalise(_unit_square_to_quad(cond.points), None, cond), cond.degenerate)
+
+    return widened_call(synthesise, q).astype(out_dtype)
+
+
+def quad_to_square(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+    """The homography taking `quad` to the unit square (paper §4.2): the adjugate of
+    `square_to_quad(quad)`.
+
+    **Arguments:** `quad`, shape `(..., 4, 2)`, as in `square_to_quad`.
+
+    **Returns:** `H`, shape `(..., 3, 3)`, scaled so `H[2, 2] = 1` (largest entry 1 where that entry
+    is zero). The zero matrix where `quad` is degenerate.
+    """
+    q, out_dtype = _prepare_quad(quad, "quad")
+    eps = float(jnp.finfo(q.dtype).eps)
+
+    def synthesise(q):
+        cond = _Conditioned(q, eps)
+        m = _adj(_unit_square_to_quad(cond.points))
+        return _finish(_denormalise(m, cond, None), cond.degenerate)
+
+    return widened_call(synthesise, q).astype(out_dtype)
+
+
+def _linear_solve_normalised(src: Quad, dst: Quad) -> Mat3:
+    """Paper §3, system (13): the 8×8 solve for `a = [a11, a21, a31, a12, a22, a32, a13, a23]`."""
+    rows_x, rows_y, rhs_x, rhs_y = [], [], [], []
+    for (u, v), (x, y) in zip(src, dst, strict=True):
+        zero, one = jnp.zeros_like(u), jnp.ones_like(u)
+        rows_x.append(jnp.stack([u, v, one, zero, zero, zero, -u * x, -v * x], axis=-1))
+        rows_y.append(jnp.stack([zero, zero, zero, u, v, one, -u * y, -v * y], axis=-1))
+        rhs_x.append(x)
+        rhs_y.append(y)
+    system = jnp.stack(rows_x + rows_y, axis=-2)
+    rhs = jnp.stack(rhs_x + rhs_y, axis=-1)
+    a = jnp.linalg.solve(system, rhs[..., None])[..., 0]
+    a = [a[..., k] for k in range(8)]
+    return (a[0], a[1], a[2]), (a[3], a[4], a[5]), (a[6], a[7], jnp.ones_like(a[0]))
+
+
+def quad_to_quad(
+    src: Float[ArrayLike, "*batch 4 2"],
+    dst: Float[ArrayLike, "*batch 4 2"],
+    method: Literal["closed_form", "linear_solve"] = "closed_form",
+) -> Float[Array, "*batch 3 3"]:
+    """The homography `H` with `transform_points(H, src) = dst`: corner `k` of `src` to corner `k`
+    of `dst`.
+
+    `method="closed_form"` (default) composes the paper's §4.1 closed form without any linear
+    solve: `H ∝ square_to_quad(dst) @ adjugate(square_to_quad(src))` (Heckbert 1989).
+    `method="linear_solve"` solves the paper's §3 8×8 system (13) with `jnp.linalg.solve`: the
+    reference path, slower. Both condition the corners first (centre, power-of-two scale).
+
+    **Arguments:**
+    - `src`, `dst`: shape `(..., 4, 2)`, `(x, y)` points; their batch dims broadcast.
+    - `method`: `"closed_form"` or `"linear_solve"`.
+
+    **Returns:** `H`, shape `broadcast(...) + (3, 3)`, mapping source to destination (the matrix of
+    `cv2.getPerspectiveTransform(src, dst)`), scaled so `H[2, 2] = 1` — or so that its largest
+    entry is 1 where the exact `H[2, 2]` is zero, e.g. when the line at infinity of `dst` passes
+    through the origin of `src`. The zero matrix where `src` or `dst` is degenerate (`is_degenerate`).
+    """
+    check_choice(method, "method", ("closed_form", "linear_solve"))
+    s, s_dtype = _prepare_quad(src, "src")
+    d, d_dtype = _prepare_quad(dst, "dst")
+    batch = broadcast_batch("src", s.shape[:-2], "dst", d.shape[:-2])
+    dtype, out_dtype = compute_dtype(s_dtype, d_dtype)
+    s = jnp.broadcast_to(s.astype(dtype), batch + (4, 2))
+    d = jnp.broadcast_to(d.astype(dtype), batch + (4, 2))
+    eps = float(jnp.finfo(dtype).eps)
+
+    def synthesise(s, d):
+        cs, cd = _Conditioned(s, eps), _Conditioned(d, eps)
+        if method == "closed_form":
+            m = _matmul(_unit_square_to_quad(cd.points), _adj(_unit_square_to_quad(cs.points)))
+        else:
+            m = _linear_solve_normalised(cs.points, cd.points)
+        return _finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate)
+
+    return widened_call(synthesise, s, d).astype(out_dtype)
+
+
+def get_perspective_transform(
+    src: Float[ArrayLike, "*batch 4 2"], dst: Float[ArrayLike, "*batch 4 2"]
+) -> Float[Array, "*batch 3 3"]:
+    """`quad_to_quad(src, dst)` under the name that OpenCV and kornia use for it."""
+    return quad_to_quad(src, dst)
+
+
+# ---------------------------------------------------------------------------------------------
+# Applying a homography, and the paper's notation
+# ---------------------------------------------------------------------------------------------
+
+
+def transform_points(
+    homography: Float[ArrayLike, "*batch 3 3"],
+    points: Float[ArrayLike, "*batch N 2"],
+    *,
+    return_valid: bool = False,
+) -> Float[Array, "*batch N 2"] | tuple[Float[Array, "*batch N 2"], Bool[Array, "*batch N"]]:
+    """Apply homographies to points, with the perspective divide.
+
+    `[x', y', w']ᵀ = H [x, y, 1]ᵀ`, result `(x'/w', y'/w')`. A point mapped to the line at infinity
+    (`|w'|` within rounding of zero, `|w'| ≤ eps·(|H20 x| + |H21 y| + |H22|)`) has no image: it
+    comes back as `(x', y')` undivided, finite, as in kornia, and is flagged by `return_valid`.
+    The sign of `w'` is not checked (a homography is defined up to scale).
+
+    **Arguments:**
+    - `homography`: shape `(..., 3, 3)`.
+    - `points`: shape `(..., N, 2)`; the batch dims broadcast against the homography's.
+    - `return_valid`: also return the `(..., N)` bool mask of points with a finite image.
+
+    **Returns:** shape `broadcast(...) + (N, 2)` (and the mask if asked).
+    """
+    h = as_matrix3(homography, "homography")
+    p = as_points(points, "points")
+    broadcast_batch("homography", h.shape[:-2], "points", p.shape[:-2])
+    dtype, out_dtype = compute_dtype(h.dtype, p.dtype)
+    h, p = h.astype(dtype), p.astype(dtype)
+    x, y = p[..., 0], p[..., 1]
+    row = [h[..., i, :, None] for i in range(3)]  # (..., 3, 1): broadcast over the N points
+    xp = row[0][..., 0, :] * x + row[0][..., 1, :] * y + row[0][..., 2, :]
+    yp = row[1][..., 0, :] * x + row[1][..., 1, :] * y + row[1][..., 2, :]
+    wx, wy, wz = row[2][..., 0, :] * x, row[2][..., 1, :] * y, row[2][..., 2, :]
+    w = wx + wy + wz
+    magnitude = jnp.abs(wx) + jnp.abs(wy) + jnp.abs(wz)
+    valid = jnp.abs(w) > jnp.finfo(dtype).eps * magnitude
+    w_safe = jnp.where(valid, w, 1.0)  # double where: no inf/NaN in the gradient at w = 0
+    out = jnp.stack([xp / w_safe, yp / w_safe], axis=-1).astype(out_dtype)
+    return (out, valid) if return_valid else out
+
+
+def paper_matrix(homography: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+    """The paper's row-vector matrix `T = Hᵀ`, for which `[x' y' w'] = [u v 1] T`.
+
+    Its entry `T[i-1, j-1]` is the paper's `a_ij` (`paper_coefficients` names them).
+
+    **Arguments:** `homography`, shape `(..., 3, 3)`. **Returns:** `T`, shape `(..., 3, 3)`.
+    """
+    return jnp.swapaxes(as_matrix3(homography, "homography"), -1, -2)
+
+
+def paper_coefficients(homography: Float[ArrayLike, "*batch 3 3"]) -> dict[str, Array]:
+    """The paper's coefficients `{"a11": ..., ..., "a33": ...}` of `T = Hᵀ`, each of shape `(...)`.
+
+    `a_ij = T[i-1, j-1] = H[j-1, i-1]`; e.g. `a31, a32` are the translation and `a13, a23` the
+    perspective terms, and `x = (a11 u + a21 v + a31) / (a13 u + a23 v + a33)`.
+    """
+    t = paper_matrix(homography)
+    return {f"a{i + 1}{j + 1}": t[..., i, j] for i in range(3) for j in range(3)}
