@@ -374,7 +374,8 @@ def quad_to_quad(
     **Returns:** `H`, shape `broadcast(...) + (3, 3)`, mapping source to destination (the matrix of
     `cv2.getPerspectiveTransform(src, dst)`), scaled so `H[2, 2] = 1` — or so that its largest
     entry is 1 where the exact `H[2, 2]` is zero, e.g. when the line at infinity of `dst` passes
-    through the origin of `src`. The zero matrix where `src` or `dst` is degenerate (`is_degenerate`).
+    through the origin of `src`. The zero matrix where `src` or `dst` is degenerate
+    (`is_degenerate`).
     """
     check_choice(method, "method", ("closed_form", "linear_solve"))
     s, s_dtype = _prepare_quad(src, "src")
