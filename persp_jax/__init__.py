@@ -6,6 +6,7 @@ points are `(..., N, 2)` as `(x, y)`; homographies are `(..., 3, 3)` column-vect
 source to destination; images are `(..., H, W)` or `(..., H, W, C)` with integer pixel centres.
 """
 
+from .sampling import sample as sample
 from .synthesis import adjugate as adjugate
 from .synthesis import check_quad as check_quad
 from .synthesis import get_perspective_transform as get_perspective_transform
@@ -17,6 +18,9 @@ from .synthesis import quad_to_quad as quad_to_quad
 from .synthesis import quad_to_square as quad_to_square
 from .synthesis import square_to_quad as square_to_quad
 from .synthesis import transform_points as transform_points
+from .warp import rectify as rectify
+from .warp import template_corners as template_corners
+from .warp import warp_perspective as warp_perspective
 
 __version__ = "0.1.0"
 
@@ -30,6 +34,10 @@ __all__ = [
     "paper_matrix",
     "quad_to_quad",
     "quad_to_square",
+    "rectify",
+    "sample",
     "square_to_quad",
+    "template_corners",
     "transform_points",
+    "warp_perspective",
 ]
