@@ -6,6 +6,8 @@ points are `(..., N, 2)` as `(x, y)`; homographies are `(..., 3, 3)` column-vect
 source to destination; images are `(..., H, W)` or `(..., H, W, C)` with integer pixel centres.
 """
 
+from .dlt import check_correspondences as check_correspondences
+from .dlt import homography_from_points as homography_from_points
 from .sampling import sample as sample
 from .synthesis import adjugate as adjugate
 from .synthesis import check_quad as check_quad
@@ -26,8 +28,10 @@ __version__ = "0.1.0"
 
 __all__ = [
     "adjugate",
+    "check_correspondences",
     "check_quad",
     "get_perspective_transform",
+    "homography_from_points",
     "is_convex",
     "is_degenerate",
     "paper_coefficients",
