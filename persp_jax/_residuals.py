@@ -1,0 +1,158 @@
+"""The photometric residual of one pyramid level as a function of the 8 corner coordinates.
+
+The residual of template pixel `(u, v)` (level-0 template pixels) is the loss of `losses.py`
+between its template value and the image sampled at `H(corners) · (u, v)`, divided by `2**l` to
+get level-`l` image pixels (`pyramid.to_level`).
+
+Jacobian. A Gauss–Newton solver needs `∂r/∂corners`, `N × 8`. By the chain rule it is the image
+gradient at the warped positions times `∂(warped position)/∂corners`; the second factor is cheap
+elementwise arithmetic on the 3×3 homography. `_sample_with_gradient` supplies the first factor
+through a `jax.custom_jvp`: the tangent of the sampled value w.r.t. the coordinates is a smooth
+image gradient (central differences of the level image, `jnp.gradient`), sampled bilinearly by the
+same single gather as the value (one `sample` call on the channels `[I, ∂I/∂x, ∂I/∂y]`). So the
+`jax.linearize` that optimistix does per step costs one gather, and each of the 8 Jacobian columns
+a few multiply-adds per pixel. (This is the Lucas–Kanade / ECC Jacobian; the exact derivative of
+the bilinear interpolant is piecewise constant and one-sided at integer positions, exactly where an
+integer-translation optimum lies.) The solver's stationarity condition `Jᵀ r = 0` and the implicit
+adjoint's derivative of it both use this same Jacobian, so implicit gradients are consistent with
+the solutions the solver returns.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.custom_derivatives import SymbolicZero
+from jaxtyping import Float
+
+from .losses import photometric_residuals
+from .pyramid import to_level
+from .sampling import sample
+from .synthesis import transform_points
+
+# Width, in level pixels, of the ramp over which a sample's weight falls from 1 to 0 as it
+# approaches the border of the image (the line through the outermost pixel centres).
+_BORDER_RAMP = 1.0
+
+
+def gradient_stack(image: Float[Array, "H W C"]) -> Float[Array, "H W 3*C"]:
+    """`[I, ∂I/∂x, ∂I/∂y]` along the channel axis: central differences, one-sided at the edges."""
+    dy = jnp.gradient(image, axis=0) if image.shape[0] > 1 else jnp.zeros_like(image)
+    dx = jnp.gradient(image, axis=1) if image.shape[1] > 1 else jnp.zeros_like(image)
+    return jnp.concatenate([image, dx, dy], axis=-1)
+
+
+@jax.custom_jvp
+def _sample_with_gradient(stack: Array, x: Array, y: Array) -> Array:
+    """Bilinear samples of the first third of `stack`'s channels at `(x, y)`, shape `(N, C)`,
+    whose derivative w.r.t. `x, y` is the sampled gradient channels (see the module doc)."""
+    channels = stack.shape[-1] // 3
+    values, _ = sample(stack, x, y, padding="border")
+    return values[:, :channels]
+
+
+def _sample_with_gradient_jvp(primals, tangents):
+    stack, x, y = primals
+    t_stack, t_x, t_y = tangents
+    channels = stack.shape[-1] // 3
+    both, _ = sample(stack, x, y, padding="border")
+    value, gx, gy = both[:, :channels], both[:, channels:2 * channels], both[:, 2 * channels:]
+    t_out = jnp.zeros_like(value)
+    if not isinstance(t_x, SymbolicZero):
+        t_out = t_out + gx * t_x[:, None]
+    if not isinstance(t_y, SymbolicZero):
+        t_out = t_out + gy * t_y[:, None]
+    if not isinstance(t_stack, SymbolicZero):
+        # linear in the image: the same interpolation of the image's tangent
+        t_out = t_out + sample(t_stack, x, y, padding="border")[0][:, :channels]
+    return value, t_out
+
+
+_sample_with_gradient.defjvp(_sample_with_gradient_jvp, symbolic_zeros=True)
+
+
+def _ramp(distance: Array) -> Array:
+    """Smoothstep from 0 (at or beyond the border) to 1 (`_BORDER_RAMP` inside): C¹."""
+    s = jnp.clip(distance / _BORDER_RAMP, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def corners_homography(corners: Float[Array, "4 2"], height: int, width: int) -> Array:
+    """The homography from an `(height, width)` template's pixels to `corners`, `(3, 3)`.
+
+    `square_to_quad(corners) · diag(1/(w-1), 1/(h-1), 1)` by the paper's §4.1 closed form, with
+    `H[2, 2] = 1`. Written here rather than calling `synthesis.square_to_quad` because that one
+    widens float32 to float64 inside a `jax.enable_x64` block, which the linear function of a
+    `jax.linearize` (what optimistix builds every step) cannot replay with x64 disabled. The
+    corners are centred first, which is what keeps float32 accurate. Where the corners are
+    degenerate (`den = 0`) the result is finite and meaningless: callers weigh those samples by
+    `transform_points`' validity, and a solver never accepts such a step.
+    """
+    centre = jnp.mean(corners, axis=0)
+    q = corners - centre
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = (tuple(q[k]) for k in range(4))
+    b1, b2, b3, b4, b5 = x1 - x0, x2 - x0, x3 - x0, x1 - x2, x3 - x2
+    c1, c2, c3, c4, c5 = y1 - y0, y2 - y0, y3 - y0, y1 - y2, y3 - y2
+    d1, d2 = b2 - b1 - b3, c2 - c1 - c3
+    den = b4 * c5 - b5 * c4
+    ok = jnp.abs(den) > jnp.finfo(q.dtype).tiny
+    inv = 1.0 / jnp.where(ok, den, 1.0)  # double where: finite value and gradient at den = 0
+    a13, a23 = (c5 * d1 - b5 * d2) * inv, (b4 * d2 - c4 * d1) * inv
+    sx, sy = 1.0 / max(width - 1, 1), 1.0 / max(height - 1, 1)
+    cx, cy = centre[0], centre[1]
+    # rows of T(centre) · square_to_quad(q) · diag(sx, sy, 1)
+    row0 = ((b1 + a13 * x1 + cx * a13) * sx, (b3 + a23 * x3 + cx * a23) * sy, x0 + cx)
+    row1 = ((c1 + a13 * y1 + cy * a13) * sx, (c3 + a23 * y3 + cy * a23) * sy, y0 + cy)
+    row2 = (a13 * sx, a23 * sy, jnp.ones_like(a13))
+    return jnp.stack([jnp.stack(row0), jnp.stack(row1), jnp.stack(row2)])
+
+
+def template_corners(height: int, width: int, dtype) -> Array:
+    """The corners of an `(height, width)` template: pixel centres TL, TR, BR, BL."""
+    w, h = width - 1, height - 1
+    return jnp.array([[0, 0], [w, 0], [w, h], [0, h]], dtype)
+
+
+class LevelData(eqx.Module):
+    """The arrays one level's residual needs (passed to the solver as `args`, never closed over).
+
+    - `template`: template values at this level, `(N, C)`; `mask`: their mask, `(N,)`.
+    - `grid`: where those pixels are, in level-0 template pixels, `(N, 2)`.
+    - `stack`: `gradient_stack` of this level's image, `(H_l, W_l, 3C)`.
+    """
+
+    template: Array
+    mask: Array
+    grid: Array
+    stack: Array
+
+
+class LevelResidual(eqx.Module):
+    """`fn(corners, data) -> residuals` for `optimistix.least_squares`, with the static options.
+
+    `warped` also gives the per-pixel validity (for the coverage of the template in the image).
+    """
+
+    level: int = eqx.field(static=True)
+    height: int = eqx.field(static=True)
+    width: int = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    robust: str | None = eqx.field(static=True)
+    robust_scale: float = eqx.field(static=True)
+
+    def warped(self, corners: Array, data: LevelData) -> tuple[Array, Array]:
+        """The image values where the template pixels land `(N, C)`, and their validity `(N,)`."""
+        homography = corners_homography(corners, self.height, self.width)
+        points, finite = transform_points(homography, data.grid, return_valid=True)
+        points = to_level(points, self.level)
+        x, y = points[:, 0], points[:, 1]
+        height, width = data.stack.shape[:2]
+        inside = (_ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y))
+        return _sample_with_gradient(data.stack, x, y), jnp.where(finite, inside, 0.0)
+
+    def __call__(self, corners: Array, data: LevelData) -> Array:
+        values, valid = self.warped(corners, data)
+        return photometric_residuals(data.template, values, data.mask, valid, loss=self.loss,
+                                     robust=self.robust, robust_scale=self.robust_scale)

@@ -1,0 +1,118 @@
+"""Photometric losses for corner refinement, written as least-squares residual vectors.
+
+Every loss here compares template values `t` with the image values `v` sampled where the template
+pixels land, pixel by pixel, under per-pixel weights `m_i = mask_i · valid_i` in `[0, 1]` (the
+template mask times a smooth validity ramp that is 0 for samples outside the image). It returns
+residuals `r` whose sum of squares is `K` times the loss, `K = Σ mask_i²` (the template's own
+weight), so that a least-squares solver (Levenberg–Marquardt) can use them directly:
+
+    loss = Σ r² / K = Σ_i m_i² ψ(e_i)² / max(Σ_i m_i², 1) / C
+
+a weighted mean over the pixels that are inside the image, with errors `e` in units of the
+template's standard deviation, so the loss is dimensionless (the same for 0..1 and 0..255 images)
+and `Σ r²` grows with the template's size as a Gauss–Newton solver expects. Normalising by the
+weight inside the image means a warp cannot lower the loss by pushing pixels out of the image, and
+the `max(·, 1)` keeps a template wholly outside finite (residuals 0).
+
+- `loss="ssd"`: `e = (v - t) / σ_t` (sum of squared differences; `σ_t` is the template's
+  standard deviation under its mask, a constant).
+- `loss="zncc"`: `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t`, weighted means and standard deviations per
+  channel; then `loss = 2 (1 - ZNCC)`. Invariant to a gain and bias change of the image, as
+  OpenCV's ECC criterion.
+- `robust=None | "charbonnier" | "huber"`: `ψ` turns the squared error into a robust penalty
+  `2ρ(e)` (`ψ(e) = sign(e) sqrt(2ρ(e))`), linear rather than quadratic beyond the scale `ε`, so
+  occluded pixels pull far less; `ε = robust_scale` (errors are in units of σ).
+  Charbonnier, `ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`, is smooth everywhere; Huber is `e²/2` inside
+  `ε`, `ε(|e| - ε/2)` outside.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+from jaxtyping import Float
+
+from ._checks import check_choice
+
+__all__ = ["LOSSES", "ROBUST", "photometric_residuals", "robust_residual"]
+
+LOSSES = ("ssd", "zncc")
+ROBUST = (None, "charbonnier", "huber")
+
+# A standard deviation never counts as smaller than this fraction of the root mean square of the
+# values (nor than the absolute floor below): a flat or empty patch gets finite normalised errors.
+_STD_REL_FLOOR = 1e-6
+_STD_ABS_FLOOR = 1e-12
+
+
+def robust_residual(e: Array, kind: str | None, scale: Array | float) -> Array:
+    """`ψ(e) = e · sqrt(2ρ(e) / e²)`, written so that it is smooth and finite at `e = 0`.
+
+    **Arguments:** `e` errors (any shape); `kind` one of `ROBUST`; `scale` the robust scale `ε`
+    (positive, broadcastable). **Returns:** `ψ(e)`, same shape; `ψ(e) ≈ e` for `|e| << ε`.
+    """
+    check_choice(kind, "robust", ROBUST)
+    if kind is None:
+        return e
+    if kind == "charbonnier":
+        # 2ρ/e² = 2 / (1 + sqrt(1 + s)), s = (e/ε)²: no division by e anywhere
+        s = jnp.square(e / scale)
+        return e * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + s)))
+    # huber: 2ρ/e² = 1 inside, (2ε|e| - ε²)/e² outside (there e² > ε² > 0: double where)
+    a = jnp.abs(e)
+    outside = a > scale
+    e2 = jnp.where(outside, jnp.square(e), 1.0)
+    factor = jnp.where(outside, (2.0 * scale * a - jnp.square(scale)) / e2, 1.0)
+    return e * jnp.sqrt(factor)
+
+
+def _weighted_stats(values: Array, w2: Array, total: Array) -> tuple[Array, Array]:
+    """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`."""
+    mean = jnp.sum(w2[:, None] * values, axis=0) / total
+    centred = values - mean
+    var = jnp.sum(w2[:, None] * jnp.square(centred), axis=0) / total
+    mean_square = jnp.sum(w2[:, None] * jnp.square(values), axis=0) / total
+    floor = jnp.square(_STD_REL_FLOOR) * mean_square + jnp.square(_STD_ABS_FLOOR)
+    return mean, jnp.sqrt(var + floor)
+
+
+def photometric_residuals(
+    template: Float[Array, "N C"],
+    warped: Float[Array, "N C"],
+    mask: Float[Array, " N"],
+    valid: Float[Array, " N"],
+    *,
+    loss: str = "ssd",
+    robust: str | None = None,
+    robust_scale: float = 0.1,
+) -> Float[Array, " N*C"]:
+    """Residuals `r` with `Σ r² = K · loss`, `K = Σ mask²` (see the module doc).
+
+    **Arguments:**
+    - `template`: template values, shape `(N, C)` (N pixels, C channels).
+    - `warped`: the image sampled where those pixels land, shape `(N, C)`.
+    - `mask`: the template's weights in `[0, 1]`, shape `(N,)`.
+    - `valid`: the samples' validity in `[0, 1]` (0 outside the image), shape `(N,)`.
+    - `loss`: `"ssd"` or `"zncc"`; `robust`: `None`, `"charbonnier"` or `"huber"`;
+      `robust_scale`: the robust scale `ε`, in template standard deviations.
+
+    **Returns:** residuals, shape `(N·C,)`. Finite for any finite input, including all-zero
+    weights (residuals 0) and flat patches.
+    """
+    check_choice(loss, "loss", LOSSES)
+    check_choice(robust, "robust", ROBUST)
+    mask2 = jnp.square(mask)
+    own = jnp.maximum(jnp.sum(mask2), 1.0)
+    w2 = mask2 * jnp.square(valid)
+    inside = jnp.maximum(jnp.sum(w2), 1.0)
+    channels = template.shape[-1]
+    if loss == "ssd":
+        _, t_std = _weighted_stats(template, mask2, own)
+        error = (warped - template) / t_std
+    else:
+        t_mean, t_std = _weighted_stats(template, w2, inside)
+        v_mean, v_std = _weighted_stats(warped, w2, inside)
+        error = (warped - v_mean) / v_std - (template - t_mean) / t_std
+    error = robust_residual(error, robust, robust_scale)
+    scale = mask * valid * jnp.sqrt(own / (inside * channels))
+    return (scale[:, None] * error).reshape(-1)

@@ -1,0 +1,121 @@
+"""Gaussian image pyramids with integer pixel centres, for coarse-to-fine refinement.
+
+Level 0 is the image itself. Level `l + 1` is level `l` blurred by the 5-tap binomial kernel
+`(1, 4, 6, 4, 1) / 16` (a Gaussian of σ ≈ 1 px, the kernel of `cv2.pyrDown`), with the border
+reflected about the edge pixels (`cv2.BORDER_REFLECT_101`), and then decimated by keeping the
+even rows and columns: pixel `[i, j]` of level `l + 1` is the blurred level-`l` pixel
+`[2i, 2j]`. A level of size `n` has `(n + 1) // 2` pixels along that axis at the next level, as
+`cv2.pyrDown`.
+
+Coordinates. With integer pixel centres (pixel `[i, j]` at `x = j`, `y = i`) the centre of
+level-`(l+1)` pixel `j` is the centre of level-`l` pixel `2j`, so a point `p` in level-0 pixels is
+at `p / 2**l` in level-`l` pixels — a pure scaling, no half-pixel offset (a pyramid that averaged
+2×2 blocks instead would put level-`(l+1)` pixel `j` at `2j + 1/2`). `to_level` and `from_level`
+apply it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+from jax import Array
+from jaxtyping import ArrayLike, Float
+
+from ._checks import compute_dtype
+
+__all__ = ["MIN_LEVEL_SIZE", "default_levels", "from_level", "gaussian_pyramid", "pyr_down",
+           "to_level"]
+
+# The smallest side, in pixels, that a template may have at the coarsest level of a pyramid. A
+# 5-tap blur of anything smaller is mostly border, and 8 free corner coordinates need far more
+# than a few dozen pixels to be well determined.
+MIN_LEVEL_SIZE = 8
+
+# The side the default number of levels aims for at the coarsest level: large enough for the
+# template to keep recognisable structure, small enough that corner errors of an eighth of the
+# template size shrink to a couple of pixels there.
+_DEFAULT_COARSEST = 24
+
+_BINOMIAL = (1.0, 4.0, 6.0, 4.0, 1.0)
+
+
+def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -> int:
+    """The number of pyramid levels for a template of `(height, width)` pixels.
+
+    The largest `L` whose coarsest level keeps a side of at least `coarsest` pixels:
+    `L = 1 + floor(log2(min(height, width) / coarsest))`, at least 1. With the default 24:
+    64 px -> 2 levels, 128 px -> 3, 256 px -> 4, 512 px -> 5.
+    """
+    side = min(int(height), int(width))
+    if side < 2 * coarsest:
+        return 1
+    return 1 + int(math.floor(math.log2(side / coarsest)))
+
+
+def _blur_axis(image: Array, axis: int) -> Array:
+    """The binomial blur along `axis`, border reflected about the edge pixel (REFLECT_101)."""
+    n = image.shape[axis]
+    if n == 1:
+        return image
+    pad = [(0, 0)] * image.ndim
+    pad[axis] = (2, 2)
+    # jnp.pad's "reflect" excludes the edge pixel (`-1 -> 1`): OpenCV's BORDER_REFLECT_101. A
+    # side of 2 pixels cannot reflect by 2, so "symmetric" (`-1 -> 0`) stands in there.
+    padded = jnp.pad(image, pad, mode="reflect" if n > 2 else "symmetric")
+    total = 0.0
+    for k, weight in enumerate(_BINOMIAL):
+        index = [slice(None)] * image.ndim
+        index[axis] = slice(k, k + n)
+        total = total + (weight / 16.0) * padded[tuple(index)]
+    return total
+
+
+def pyr_down(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
+    """One pyramid step: binomial blur, then keep the even rows and columns.
+
+    **Arguments:** `image`, shape `(H, W)` or `(H, W, C)`.
+
+    **Returns:** shape `((H + 1) // 2, (W + 1) // 2)` (plus `C`); pixel `[i, j]` is the blurred
+    input at `[2i, 2j]`, so a point `p` of the input is at `p / 2` in the output. Integer images
+    are promoted to the default float dtype, float16/bfloat16 are computed in float32.
+    """
+    img = jnp.asarray(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    dtype, out_dtype = compute_dtype(img.dtype)
+    img = img.astype(dtype)
+    blurred = _blur_axis(_blur_axis(img, 0), 1)
+    return blurred[::2, ::2].astype(out_dtype)
+
+
+def gaussian_pyramid(image: Float[ArrayLike, "H W *C"], levels: int) -> list[Array]:
+    """The Gaussian pyramid `[level 0 (the image), level 1, …, level levels-1]`.
+
+    **Arguments:**
+    - `image`: shape `(H, W)` or `(H, W, C)`; `jax.vmap` for batches.
+    - `levels`: the number of levels, at least 1 (`default_levels` suggests one).
+
+    **Returns:** a list of `levels` arrays; level `l` has shape about `(H / 2**l, W / 2**l)`, and a
+    level-0 point `p` lies at `to_level(p, l) = p / 2**l` in it.
+    """
+    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
+        raise ValueError(f"`levels` must be an integer >= 1, got {levels!r}")
+    img = jnp.asarray(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    dtype, _ = compute_dtype(img.dtype)
+    pyramid = [img.astype(dtype)]
+    for _ in range(levels - 1):
+        pyramid.append(pyr_down(pyramid[-1]))
+    return pyramid
+
+
+def to_level(points: Float[ArrayLike, "*batch 2"], level: int) -> Float[Array, "*batch 2"]:
+    """Level-0 pixel coordinates to level-`level` ones: `p / 2**level` (exact in binary)."""
+    return jnp.asarray(points) * (0.5 ** level)
+
+
+def from_level(points: Float[ArrayLike, "*batch 2"], level: int) -> Float[Array, "*batch 2"]:
+    """Level-`level` pixel coordinates to level-0 ones: `p * 2**level` (exact in binary)."""
+    return jnp.asarray(points) * (2.0 ** level)

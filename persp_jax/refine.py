@@ -1,0 +1,286 @@
+"""Photometric corner refinement: the 4-point homography that best aligns a template with an image.
+
+`refine_corners(template, image, corners)` finds the 8 corner coordinates (where the template's
+corners land in `image`) minimising a photometric loss (`losses.py`) between the template and the
+image sampled through the homography of those corners, coarse to fine over a Gaussian pyramid
+(`pyramid.py`), with an optimistix solver at each level (Levenberg–Marquardt by default). The job
+of OpenCV's `findTransformECC(MOTION_HOMOGRAPHY)` and kornia's `ImageRegistrator`.
+
+Compilation. The whole refinement — pyramids, every level's solve, the final checks — is one
+module-level `equinox.filter_jit` function whose static key is the shapes, dtypes and options;
+the arrays are its arguments, never closed over, so repeated calls with new data of the same
+shapes reuse one compiled program. The default solvers are cached per (dtype, rtol, atol), so they
+hash equal from call to call; pass a user solver as the same object each time for the same
+reason.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import equinox as eqx
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jax import Array
+from jaxtyping import ArrayLike, Bool, Float, Int
+
+from ._checks import as_points, check_choice, compute_dtype
+from ._residuals import LevelData, LevelResidual, corners_homography, gradient_stack
+from .losses import LOSSES, ROBUST
+from .pyramid import MIN_LEVEL_SIZE, default_levels, gaussian_pyramid, pyr_down
+
+__all__ = ["RefineResult", "default_solver", "refine_corners"]
+
+# Default (rtol, atol) per dtype: optimistix's Cauchy test asks both the corner update (pixels,
+# relative to the corner coordinates) and every residual's change to fall under them. float32
+# cannot resolve much below ~1e-6 of a few-hundred-pixel coordinate, so asking for less would
+# never terminate.
+_DEFAULT_TOLERANCES = {
+    jnp.dtype(jnp.float32): (1e-5, 1e-6),
+    jnp.dtype(jnp.float64): (1e-8, 1e-10),
+}
+_DEFAULT_MAX_STEPS = 64
+
+
+class RefineResult(eqx.Module):
+    """What `refine_corners` returns (a pytree: `jax.vmap` gives every field a batch axis).
+
+    - `corners`: `(4, 2)`, refined corners in image pixels (TL, TR, BR, BL) — the initial corners
+      whenever `success` is False.
+    - `homography`: `(3, 3)`, template pixels -> image pixels, for `corners`.
+    - `loss`: the level-0 loss at `corners`; `initial_loss`: at the initial corners. Never
+      `loss > initial_loss`.
+    - `success`: the finest level's solve succeeded, the result is finite, not worse than the
+      start, and at least `min_coverage` of the template lies inside the image.
+    - `num_steps`: `(levels,)` solver steps per level, coarsest level first.
+    - `level_success`: `(levels,)` whether each level's solve reported success.
+    - `coverage`: the fraction of the (masked) template inside the image at `corners`.
+    """
+
+    corners: Float[Array, "4 2"]
+    homography: Float[Array, "3 3"]
+    loss: Float[Array, ""]
+    initial_loss: Float[Array, ""]
+    success: Bool[Array, ""]
+    num_steps: Int[Array, " levels"]
+    level_success: Bool[Array, " levels"]
+    coverage: Float[Array, ""]
+
+
+@functools.lru_cache(maxsize=32)
+def default_solver(dtype=jnp.float32, rtol: float | None = None,
+                   atol: float | None = None) -> optx.LevenbergMarquardt:
+    """The default solver: `optimistix.LevenbergMarquardt` with per-dtype tolerances.
+
+    float32: `rtol=1e-5, atol=1e-6`; float64: `rtol=1e-8, atol=1e-10` (either can be overridden).
+    Cached, so that the same arguments give the same object and no recompilation.
+    """
+    dtype = jnp.dtype(dtype)
+    default_rtol, default_atol = _DEFAULT_TOLERANCES.get(dtype, _DEFAULT_TOLERANCES[
+        jnp.dtype(jnp.float32)])
+    # The damped Gauss-Newton system is 8x8: solving it through the normal equations costs a
+    # Cholesky of J^T J, where lineax's default QR factorises the whole (N + 8) x 8 Jacobian.
+    return optx.LevenbergMarquardt(
+        rtol=default_rtol if rtol is None else float(rtol),
+        atol=default_atol if atol is None else float(atol),
+        linear_solver=lx.Normal(lx.Cholesky()),
+    )
+
+
+class _Options(eqx.Module):
+    levels: int = eqx.field(static=True)
+    loss: str = eqx.field(static=True)
+    robust: str | None = eqx.field(static=True)
+    robust_scale: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    min_coverage: float = eqx.field(static=True)
+
+
+def _level_grid(height: int, width: int, level: int, dtype) -> Array:
+    """Level-`level` template pixel centres in level-0 template pixels, `(h_l * w_l, 2)`."""
+    step = 2.0 ** level
+    ys, xs = np.meshgrid(np.arange(height) * step, np.arange(width) * step, indexing="ij")
+    return jnp.asarray(np.stack([xs.ravel(), ys.ravel()], axis=-1), dtype)
+
+
+def _coverage(residual: LevelResidual, corners: Array, data: LevelData) -> Array:
+    _, valid = residual.warped(corners, data)
+    mask2 = jnp.square(data.mask)
+    return jnp.sum(mask2 * jnp.square(valid)) / jnp.maximum(jnp.sum(mask2), 1e-12)
+
+
+def _loss(residual: LevelResidual, corners: Array, data: LevelData) -> Array:
+    own = jnp.maximum(jnp.sum(jnp.square(data.mask)), 1.0)
+    return jnp.sum(jnp.square(residual(corners, data))) / own
+
+
+def _refine(template, image, corners, mask, solver, options: _Options) -> RefineResult:
+    dtype = corners.dtype
+    height, width, channels = template.shape
+    templates = gaussian_pyramid(template, options.levels)
+    images = gaussian_pyramid(image, options.levels)
+    masks = [mask]
+    for _ in range(options.levels - 1):
+        masks.append(pyr_down(masks[-1]))
+    adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
+
+    def level_problem(level):
+        t = templates[level]
+        residual = LevelResidual(level, height, width, options.loss, options.robust,
+                                 options.robust_scale)
+        data = LevelData(
+            template=t.reshape(-1, channels),
+            mask=masks[level].reshape(-1),
+            grid=_level_grid(t.shape[0], t.shape[1], level, dtype),
+            stack=gradient_stack(images[level]),
+        )
+        return residual, data
+
+    y = corners
+    num_steps, level_success = [], []
+    for level in reversed(range(options.levels)):
+        residual, data = level_problem(level)
+        sol = optx.least_squares(residual, solver, y, args=data, max_steps=options.max_steps,
+                                 throw=False, adjoint=adjoint)
+        finite = jnp.all(jnp.isfinite(sol.value))
+        # double where: a non-finite iterate never reaches the next level (nor its gradient)
+        y = jnp.where(finite, jnp.where(finite, sol.value, 0.0), y)
+        num_steps.append(sol.stats["num_steps"])
+        level_success.append((sol.result == optx.RESULTS.successful) & finite)
+
+    # residual and data of level 0 are the last ones built
+    initial_loss = _loss(residual, corners, data)
+    loss = _loss(residual, y, data)
+    coverage = _coverage(residual, y, data)
+    accepted = (jnp.isfinite(loss) & (loss <= initial_loss)
+                & (coverage >= options.min_coverage))
+    refined = jnp.where(accepted, y, corners)
+    return RefineResult(
+        corners=refined,
+        homography=corners_homography(refined, height, width),
+        loss=jnp.where(accepted, loss, initial_loss),
+        initial_loss=initial_loss,
+        success=accepted & level_success[-1],
+        num_steps=jnp.stack(num_steps),
+        level_success=jnp.stack(level_success),
+        coverage=jnp.where(accepted, coverage, _coverage(residual, corners, data)),
+    )
+
+
+_refine_jit = eqx.filter_jit(_refine)
+
+
+def _as_image(x, name: str) -> Array:
+    a = jnp.asarray(x)
+    if a.ndim not in (2, 3):
+        raise ValueError(f"`{name}` must have shape (H, W) or (H, W, C), got shape {a.shape}; "
+                         "use jax.vmap for batches")
+    if not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
+        raise TypeError(f"`{name}` must be a real floating or integer array, got {a.dtype}")
+    return a if a.ndim == 3 else a[..., None]
+
+
+def refine_corners(
+    template: Float[ArrayLike, "h w *C"],
+    image: Float[ArrayLike, "H W *C"],
+    corners: Float[ArrayLike, "4 2"],
+    *,
+    mask: Float[ArrayLike, "h w"] | None = None,
+    loss: str = "ssd",
+    robust: str | None = None,
+    robust_scale: float = 0.1,
+    levels: int | None = None,
+    solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = _DEFAULT_MAX_STEPS,
+    min_coverage: float = 0.25,
+) -> RefineResult:
+    """Refine where a template's corners lie in an image, against a photometric loss.
+
+    Minimises `losses.photometric_residuals` between `template` and `image` sampled (bilinearly)
+    at `H · (u, v)` for every template pixel `(u, v)`, over the 8 coordinates of `corners`, where
+    `H = quad_to_quad(template corners, corners)` and the template corners are the pixel centres
+    `(0, 0), (w-1, 0), (w-1, h-1), (0, h-1)`. Coarse to fine: `levels` Gaussian pyramid levels,
+    solved coarsest first, each starting from the previous level's corners (coordinates always in
+    level-0 pixels). Samples outside the image are excluded smoothly (their weight ramps to 0 over
+    the last pixel before the border), never counted as black.
+
+    **Arguments:**
+    - `template`: `(h, w)` or `(h, w, C)`; `image`: `(H, W)` or `(H, W, C)`, the same number of
+      channels. No batch dims: `jax.vmap` over `(template, image, corners)` for batches.
+    - `corners`: `(4, 2)` initial corners in image pixels, TL, TR, BR, BL, as `(x, y)`.
+    - `mask`: optional `(h, w)` template weights in `[0, 1]` (0 = ignore the pixel).
+    - `loss`: `"ssd"` or `"zncc"` (zero-mean normalised: ignores gain and bias); `robust`:
+      `None`, `"charbonnier"` or `"huber"` (for occlusion); `robust_scale` (see `losses.py`).
+    - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (128 px: 3, 256 px: 4).
+      The template's coarsest level must keep a side of at least `MIN_LEVEL_SIZE` (8) pixels.
+    - `solver`: any optimistix least-squares solver or minimiser; default
+      `default_solver(dtype, rtol, atol)` (Levenberg–Marquardt). Reuse the same object across
+      calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
+    - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
+      the image at the result for it to count as a success.
+
+    **Returns:** a `RefineResult`. Never worse than the start: if the solve fails, diverges,
+    ends with a higher loss or with the template (mostly) outside the image, `corners` are the
+    initial ones and `success` is False. Every field is finite for finite inputs, including a
+    template wholly outside the image.
+
+    **Dtypes:** computed in the promoted dtype of the inputs (integer images: the default float
+    dtype; float16/bfloat16: float32), which is also the result's.
+
+    **Derivatives:** `jax.grad`/`jax.jacrev` of functions of the result w.r.t. `template`,
+    `image`, `corners` and `mask` go through optimistix's `ImplicitAdjoint` (the implicit
+    function theorem at the finest level's optimum): no backpropagation through the iterations.
+    The refined corners do not depend on the initial ones locally (zero gradient), except where
+    the initial corners are returned.
+    """
+    t = _as_image(template, "template")
+    img = _as_image(image, "image")
+    if jnp.ndim(template) != jnp.ndim(image) or t.shape[-1] != img.shape[-1]:
+        raise ValueError(
+            f"`template` {tuple(jnp.shape(template))} and `image` {tuple(jnp.shape(image))} "
+            "must have the same number of channels"
+        )
+    c = as_points(corners, "corners", 4)
+    if c.ndim != 2:
+        raise ValueError(f"`corners` must have shape (4, 2), got shape {c.shape}; use jax.vmap "
+                         "for batches")
+    height, width = t.shape[:2]
+    if min(img.shape[:2]) < 2:
+        raise ValueError(f"`image` must be at least 2x2 pixels, got shape {img.shape[:2]}")
+    check_choice(loss, "loss", LOSSES)
+    check_choice(robust, "robust", ROBUST)
+    if levels is None:
+        levels = default_levels(height, width)
+    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
+        raise ValueError(f"`levels` must be an integer >= 1, got {levels!r}")
+    coarsest = min(height, width) / 2 ** (levels - 1)
+    if coarsest < MIN_LEVEL_SIZE:
+        most = max(0, int(np.floor(np.log2(min(height, width) / MIN_LEVEL_SIZE)))) + 1
+        hint = (f"use levels <= {most}" if min(height, width) >= MIN_LEVEL_SIZE
+                else f"the template must be at least {MIN_LEVEL_SIZE}x{MIN_LEVEL_SIZE} pixels")
+        raise ValueError(
+            f"`template` of size {(height, width)} is too small for {levels} pyramid levels: its "
+            f"coarsest level would have a side of {coarsest:g} px, under {MIN_LEVEL_SIZE}; {hint}"
+        )
+    if not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}")
+    dtype, _ = compute_dtype(t.dtype, img.dtype, c.dtype)
+    if mask is None:
+        m = jnp.ones((height, width), dtype)
+    else:
+        m = jnp.asarray(mask)
+        if m.shape != (height, width):
+            raise ValueError(f"`mask` must have the template's shape {(height, width)}, got "
+                             f"{m.shape}")
+        m = m.astype(dtype)
+    if solver is None:
+        solver = default_solver(dtype, rtol, atol)
+    elif rtol is not None or atol is not None:
+        raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
+                         "your own `solver` when constructing it")
+    options = _Options(levels, loss, robust, float(robust_scale), max_steps, float(min_coverage))
+    return _refine_jit(t.astype(dtype), img.astype(dtype), c.astype(dtype), m, solver, options)
