@@ -23,6 +23,7 @@ one line on stderr and no output file written.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import sys
@@ -86,6 +87,16 @@ def parse_size(text: str) -> tuple[int, int]:
             f"size {text!r} is not WIDTHxHEIGHT in whole pixels, e.g. 640x480"
         ) from None
     return _check_size(width, height, f"size {text!r}", argparse.ArgumentTypeError)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive integer")
+    return value
 
 
 def _check_size(width: int, height: int, what: str, error=InputError) -> tuple[int, int]:
@@ -168,13 +179,20 @@ def draw_overlay(image: np.ndarray, quads: list[tuple[str, np.ndarray, tuple]]) 
 # ---------------------------------------------------------------------------------------------
 
 
-def _rectify(image: np.ndarray, corners: np.ndarray, height: int, width: int) -> np.ndarray:
-    import jax.numpy as jnp
+@functools.cache
+def _rectify_jit():
+    import jax
 
-    import persp_jax as pj
+    from .warp import rectify
 
-    out = pj.rectify(jnp.asarray(image, jnp.float32), jnp.asarray(corners, jnp.float32),
-                     (height, width))
+    return jax.jit(rectify, static_argnums=2, static_argnames=("mode", "padding"))
+
+
+def _rectify(image: np.ndarray, corners: np.ndarray, height: int, width: int,
+             **warp_kwargs) -> np.ndarray:
+    """`pj.rectify` in float32 on NumPy arrays, compiled once per shape and option set."""
+    out = _rectify_jit()(np.asarray(image, np.float32), np.asarray(corners, np.float32),
+                         (height, width), **warp_kwargs)
     return np.asarray(out)
 
 
@@ -183,18 +201,23 @@ def cmd_rectify(args) -> int:
     image = read_image(args.image)
     check_corners(args.corners)
     width, height = args.size if args.size is not None else infer_size(args.corners)
-    write_image(out, _rectify(image, args.corners, height, width))
+    write_image(out, _rectify(image, args.corners, height, width, mode=args.mode,
+                              padding=args.padding))
     print(f"{out}: {width}x{height}")
     return 0
 
 
-def _refine(template: np.ndarray, image: np.ndarray, corners: np.ndarray):
-    import jax.numpy as jnp
+def _refine(template: np.ndarray, image: np.ndarray, corners: np.ndarray, **options):
+    """`refine_corners` in float32 on NumPy arrays (it compiles once per shape and option set)."""
+    from .refine import refine_corners
 
-    import persp_jax as pj
+    return refine_corners(np.asarray(template, np.float32), np.asarray(image, np.float32),
+                          np.asarray(corners, np.float32), **options)
 
-    return pj.refine_corners(jnp.asarray(template, jnp.float32), jnp.asarray(image, jnp.float32),
-                             jnp.asarray(corners, jnp.float32))
+
+def _steps(result) -> list[int]:
+    """Solver steps per pyramid level, coarsest first."""
+    return np.atleast_1d(np.asarray(result.num_steps)).astype(int).tolist()
 
 
 def _output_names(images: list[str]) -> list[str]:
@@ -212,32 +235,36 @@ def _output_names(images: list[str]) -> list[str]:
 def cmd_align(args) -> int:
     from tqdm import tqdm
 
-    template_rgb = read_image(args.template)
-    template = to_grey(template_rgb)
+    template = to_grey(read_image(args.template))
     h, w = template.shape
     _check_size(w, h, f"template {args.template}")
     check_corners(args.corners)
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: exists and is not a directory")
-    outdir.mkdir(parents=True, exist_ok=True)
+    options = {"loss": args.loss, "max_steps": args.max_steps}
 
-    records, unreadable, unconverged = [], 0, 0
+    records, failed, unconverged = [], 0, 0
     bar = tqdm(list(zip(args.images, _output_names(args.images), strict=True)), desc="align",
-               unit="image", file=sys.stderr,
-               disable=args.no_progress or len(args.images) < 2)
+               unit="image", file=sys.stderr, disable=args.no_progress or len(args.images) < 2)
     for path, name in bar:
         try:
             image = read_image(path)
+            if min(image.shape[:2]) < 2:
+                raise InputError(f"{path}: image of {image.shape[1]}x{image.shape[0]} pixels is "
+                                 "too small to align to")
         except InputError as e:
-            unreadable += 1
-            bar.write(f"{PROG}: skipped: {e}", file=sys.stderr)
+            if len(args.images) == 1:
+                raise
+            failed += 1
+            bar.write(f"{PROG}: skipped {path}: {e}", file=sys.stderr)
             records.append({"image": path, "error": str(e)})
             continue
-        result = _refine(template, to_grey(image), args.corners)
+        result = _refine(template, to_grey(image), args.corners, **options)
         refined = np.asarray(result.corners, np.float64)
         success = bool(result.success)
         unconverged += not success
+        outdir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
         rectified = write_image(outdir / f"{name}_rectified.png",
                                 _rectify(image, refined, h, w))
         overlay = write_image(outdir / f"{name}_overlay.png", draw_overlay(
@@ -250,23 +277,22 @@ def cmd_align(args) -> int:
             "loss": float(result.loss),
             "initial_loss": float(result.initial_loss),
             "success": success,
-            "num_steps": int(result.num_steps),
+            "num_steps": _steps(result),
             "rectified": str(rectified),
             "overlay": str(overlay),
         }
         records.append(record)
         if not args.json:
-            flag = "" if success else "  [did not converge]"
+            flag = "" if success else "  [did not converge: corners left at the start]"
             bar.write(f"{path}: {_format_corners(refined)}  (loss {record['initial_loss']:.4g}"
-                      f" -> {record['loss']:.4g}, {record['num_steps']} steps){flag}",
+                      f" -> {record['loss']:.4g}, {sum(record['num_steps'])} steps){flag}",
                       file=sys.stdout)
     bar.close()
     if args.json:
         print(json.dumps(records, indent=2))
-    if unreadable == len(args.images):
-        raise InputError("no image could be read" if len(args.images) > 1
-                         else records[0]["error"])
-    return 1 if unreadable or unconverged else 0
+    if failed == len(args.images):
+        raise InputError(f"none of the {failed} images could be aligned")
+    return 1 if failed or unconverged else 0
 
 
 def cmd_demo(args) -> int:
@@ -315,7 +341,7 @@ def cmd_demo(args) -> int:
         "refined_corners": refined.round(4).tolist(),
         "corner_error_before_px": before, "corner_error_after_px": after,
         "loss_before": float(result.initial_loss), "loss_after": float(result.loss),
-        "success": bool(result.success), "num_steps": int(result.num_steps),
+        "success": bool(result.success), "num_steps": _steps(result),
         "seconds_first_call_with_compile": first, "seconds_compiled": steady,
         "jax_backend": jax.default_backend(),
     }
@@ -324,7 +350,7 @@ def cmd_demo(args) -> int:
           f"start perturbed by sigma = {args.sigma:g} px")
     print(f"  mean corner error   {before:8.3f} px -> {after:.4f} px")
     print(f"  photometric loss    {summary['loss_before']:8.4g}    -> {summary['loss_after']:.4g}"
-          f"  ({summary['num_steps']} steps, converged: {summary['success']})")
+          f"  ({sum(summary['num_steps'])} steps, converged: {summary['success']})")
     print(f"  time                {first:8.2f} s first call (includes JIT compile), "
           f"{1000 * steady:.1f} ms compiled")
     print("  wrote " + ", ".join(str(p) for p in written))
@@ -352,6 +378,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output size (default: the mean lengths of the quad's opposite edges)")
     p.add_argument("-o", "--output", required=True, metavar="OUT",
                    help="output image; its extension picks the format")
+    p.add_argument("--mode", choices=("bilinear", "nearest", "bicubic"), default="bilinear",
+                   help="interpolation (default: bilinear)")
+    p.add_argument("--padding", choices=("zeros", "border", "reflection"), default="zeros",
+                   help="value of output pixels that fall outside the image (default: zeros)")
     p.set_defaults(run=cmd_rectify)
 
     p = sub.add_parser("align", help="refine where a template sits in each image",
@@ -364,6 +394,11 @@ def build_parser() -> argparse.ArgumentParser:
                    + corners_help)
     p.add_argument("-o", "--output", default=".", metavar="DIR",
                    help="directory for NAME_rectified.png and NAME_overlay.png (default: .)")
+    p.add_argument("--loss", choices=("ssd", "zncc"), default="ssd",
+                   help="photometric loss: sum of squared differences, or zero-mean normalised "
+                   "cross-correlation, which ignores gain and bias (default: ssd)")
+    p.add_argument("--max-steps", type=_positive_int, default=64, metavar="N",
+                   help="solver steps per pyramid level at most (default: 64)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=cmd_align)
