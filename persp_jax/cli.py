@@ -153,7 +153,7 @@ def draw_overlay(image: np.ndarray, quads: list[tuple[str, np.ndarray, tuple]]) 
     `quads` is a list of `(label, corners (4, 2), rgb colour)`; returns a uint8 RGB array.
     Drawn with Pillow alone (no matplotlib at run time).
     """
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     from .io import to_uint8
 
@@ -163,14 +163,22 @@ def draw_overlay(image: np.ndarray, quads: list[tuple[str, np.ndarray, tuple]]) 
     draw = ImageDraw.Draw(im)
     width = max(1, round(max(im.size) / 400))
     radius = 2 * width + 1
-    for k, (label, corners, colour) in enumerate(quads):
+    for _, corners, colour in quads:
         # pixel centre (x, y) lies at ((x + 0.5) s - 0.5) in the upscaled picture
         pts = [((x + 0.5) * scale - 0.5, (y + 0.5) * scale - 0.5) for x, y in np.asarray(corners)]
         draw.line(pts + pts[:1], fill=colour, width=width, joint="curve")
         for x, y in pts:
             draw.ellipse((x - radius, y - radius, x + radius, y + radius), outline=colour,
                          width=width)
-        draw.text((8, 8 + 14 * k), label, fill=colour)
+    size = max(14, round(max(im.size) / 50))
+    try:
+        font = ImageFont.load_default(size=size)  # scalable where Pillow has FreeType
+    except (TypeError, ValueError, OSError):
+        font = ImageFont.load_default()
+    for k, (label, _, colour) in enumerate(quads):
+        xy = (8, 8 + round(1.3 * size) * k)
+        draw.rectangle(draw.textbbox(xy, label, font=font), fill=(255, 255, 255))
+        draw.text(xy, label, fill=colour, font=font)
     return np.asarray(im)
 
 
@@ -332,8 +340,8 @@ def cmd_demo(args) -> int:
         write_image(outdir / "template.png", template),
         write_image(outdir / "rectified.png", _rectify(page, refined, h, w)),
         write_image(outdir / "overlay.png", draw_overlay(page, [
-            ("start (perturbed)", start, _BEFORE), ("refined", refined, _AFTER),
-            ("truth", truth, _TRUTH)])),
+            ("truth", truth, _TRUTH), ("start (perturbed)", start, _BEFORE),
+            ("refined", refined, _AFTER)])),
     ]
     summary = {
         "photo": "skimage.data.page()", "template_size": [w, h], "sigma_px": args.sigma,

@@ -99,7 +99,9 @@ def to_grey(image: Float[np.ndarray, "H W *C"]) -> Float[np.ndarray, "H W"]:
 
 
 def to_uint8(image) -> np.ndarray:
-    """A float image in `[0, 1]` as uint8, rounded and clipped (NaN becomes 0)."""
+    """A float image in `[0, 1]` as uint8, rounded and clipped (NaN becomes 0); uint8 as it is."""
+    if isinstance(image, np.ndarray) and image.dtype == np.uint8:
+        return image
     a = np.nan_to_num(np.asarray(image, dtype=np.float32), nan=0.0)
     return np.clip(np.rint(a * 255.0), 0, 255).astype(np.uint8)
 
@@ -143,7 +145,8 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 
 
 def write_image(path: str | os.PathLike, image) -> Path:
-    """Write a float `[0, 1]` image (`(H, W)`, `(H, W, 3)` or `(H, W, 4)`) as 8-bit, atomically.
+    """Write an image (`(H, W)`, `(H, W, 3)` or `(H, W, 4)`; float in `[0, 1]`, or uint8) as an
+    8-bit file, atomically.
 
     JPEG cannot hold alpha, so RGBA written to `.jpg` loses its alpha channel.
     """
