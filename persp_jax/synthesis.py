@@ -7,16 +7,19 @@ kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper'
 Corners are ordered as the images of the unit square `(0,0), (1,0), (1,1), (0,1)`: top-left,
 top-right, bottom-right, bottom-left.
 
-Numerics. Every corner set is centred and scaled (by a power of two, so the scaling is exact)
-before the closed form is evaluated, and the result is mapped back. In float32 this keeps the
-matrix close to the float32 rounding of the exact matrix even for small quads far from the origin.
-Returned matrices are scaled so that `H[2, 2] = 1`; where the exact `H[2, 2]` is zero (or too small
-to divide by), they are scaled so that their largest entry is 1 instead, and stay finite.
+Numerics. Every quad is taken relative to its first corner, where the closed forms need only
+corner differences and triangle areas (about a hundred multiply-adds for `quad_to_quad`). float32
+input is computed in float64 (on backends that have it) and rounded once, so the float32 matrix is
+the float32 rounding of the exact one even for small quads far from the origin; the extra width
+costs almost nothing in this memory-bound computation. Returned matrices are scaled so that
+`H[2, 2] = 1`; where the exact `H[2, 2]` is zero (or too small to divide by), they are scaled so
+that their largest entry is 1 instead, and stay finite.
 
 Degenerate quads (three corners collinear within `64·eps` of the quad's squared size, repeated
 corners, NaN or Inf) have no homography: for them every function here returns the zero matrix,
 which is finite, cannot be mistaken for a transform, and has zero gradient. `is_degenerate` tells
-which inputs those are; `check_quad` raises a readable error for them outside `jit`.
+which inputs those are (and gives the exact criterion); `check_quad` raises a readable error for
+them outside `jit`.
 """
 
 from __future__ import annotations
@@ -57,15 +60,17 @@ __all__ = [
 # taken as collinear, in units of the compute dtype's machine epsilon.
 _COLLINEAR_EPS_FACTOR = 64.0
 
-# The square centred at the origin that stands in for a degenerate quad, so that the arithmetic
-# downstream (and its gradient) stays finite.
-_SAFE_QUAD = ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5))
+# Corners 1, 2, 3 of the unit square, relative to corner 0: they stand in for a degenerate quad, so
+# that the arithmetic downstream (and its gradient) stays finite.
+_SAFE_POINTS = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
 
 
 # ---------------------------------------------------------------------------------------------
 # Small 3x3 algebra, on matrices held as nested tuples of `(...)` arrays. Written out entry by
-# entry, XLA fuses a whole synthesis into one elementwise loop; batched `(..., 3, 3)` matmuls and
-# stacks would each be a separate, much slower, pass over memory.
+# entry, XLA sees plain elementwise arithmetic it can fuse; batched `(..., 3, 3)` matmuls and
+# stacks would each be a separate, much slower, pass over memory. The Python int `0` marks a
+# structural zero (the closed forms below have several): `_mul` and `_matmul` skip it, which
+# XLA cannot do itself for floats (`x * 0.0` is not `0.0` when `x` is Inf or NaN).
 # ---------------------------------------------------------------------------------------------
 
 Mat3 = tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], tuple[Array, Array, Array]]
@@ -76,22 +81,40 @@ def _unstack(m: Array) -> Mat3:
 
 
 def _stack(m: Mat3) -> Array:
-    return jnp.stack([jnp.stack(row, axis=-1) for row in m], axis=-2)
+    shape = jnp.broadcast_shapes(*(jnp.shape(v) for row in m for v in row))
+    dtype = jnp.result_type(*(v for row in m for v in row))
+    rows = [jnp.stack([jnp.broadcast_to(jnp.asarray(v, dtype), shape) for v in row], axis=-1)
+            for row in m]
+    return jnp.stack(rows, axis=-2)
+
+
+def _mul(a, b):
+    return 0 if (isinstance(a, int) and a == 0) or (isinstance(b, int) and b == 0) else a * b
+
+
+def _sum(terms):
+    terms = [t for t in terms if not (isinstance(t, int) and t == 0)]
+    return functools.reduce(lambda a, b: a + b, terms) if terms else 0
+
+
+def _det2(a, b, c, d):
+    """`a d - b c`, skipping structural zeros."""
+    ad, bc = _mul(a, d), _mul(b, c)
+    return ad if isinstance(bc, int) else _sum((ad, -bc))
 
 
 def _adj(m: Mat3) -> Mat3:
     (a, b, c), (d, e, f), (g, h, i) = m
     return (
-        (e * i - f * h, c * h - b * i, b * f - c * e),
-        (f * g - d * i, a * i - c * g, c * d - a * f),
-        (d * h - e * g, b * g - a * h, a * e - b * d),
+        (_det2(e, f, h, i), _det2(c, b, i, h), _det2(b, c, e, f)),
+        (_det2(f, d, i, g), _det2(a, c, g, i), _det2(c, a, f, d)),
+        (_det2(d, e, g, h), _det2(b, a, h, g), _det2(a, b, d, e)),
     )
 
 
 def _matmul(p: Mat3, q: Mat3) -> Mat3:
     return tuple(
-        tuple(p[i][0] * q[0][j] + p[i][1] * q[1][j] + p[i][2] * q[2][j] for j in range(3))
-        for i in range(3)
+        tuple(_sum(_mul(p[i][k], q[k][j]) for k in range(3)) for j in range(3)) for i in range(3)
     )  # type: ignore[return-value]
 
 
@@ -112,18 +135,6 @@ def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3
     return _stack(_adj(_unstack(m.astype(dtype)))).astype(out_dtype)
 
 
-def _normalise_scale(m: Mat3) -> Mat3:
-    """Scale so that `H[2, 2] = 1`, or so the largest entry is 1 where `H[2, 2]` is (nearly) 0."""
-    h22 = m[2][2]
-    largest = functools.reduce(jnp.maximum, [jnp.abs(v) for row in m for v in row])
-    finfo = jnp.finfo(h22.dtype)
-    usable = jnp.abs(h22) > finfo.eps * largest
-    # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
-    divisor = jnp.where(usable, h22, jnp.where(largest > finfo.tiny, largest, 1.0))
-    inverse = 1.0 / divisor
-    return tuple(tuple(v * inverse for v in row) for row in m)  # type: ignore[return-value]
-
-
 # ---------------------------------------------------------------------------------------------
 # Conditioning and degeneracy
 # ---------------------------------------------------------------------------------------------
@@ -132,37 +143,51 @@ def _normalise_scale(m: Mat3) -> Mat3:
 Quad = tuple[tuple[Array, Array], ...]  # four corners, each (x, y) of shape (...)
 
 
-class _Conditioned:
-    """A quad centred and scaled by a power of two, plus whether it is degenerate.
+def _cross(p, q) -> Array:
+    return p[0] * q[1] - p[1] * q[0]
 
-    `points = (quad - centre) / scale`, corner by corner, with degenerate quads replaced by a safe
-    square so the closed form downstream stays finite (the caller zeroes their result).
+
+def _doubled_areas(p1, p2, p3) -> tuple[Array, Array, Array, Array]:
+    """Signed doubled areas `A_ijk = (p_j - p_i) × (p_k - p_i)` of the triangles (0,1,2), (2,3,0),
+    (3,0,1) and (1,2,3) of a quad whose corner 0 is the origin: three cross products give all
+    four."""
+    a012, a230, a301 = _cross(p1, p2), _cross(p2, p3), _cross(p1, p3)
+    return a012, a230, a301, a012 + a230 - a301
+
+
+class _Conditioned:
+    """A quad moved so that corner 0 is the origin and scaled by a power of two to about unit size,
+    plus whether it is degenerate.
+
+    `points = (quad - centre) / scale`, corner by corner, with `centre` = corner 0: corner 0 then
+    becomes the structural zero `(0, 0)`, which drops a quarter of the closed form's arithmetic.
+    The differences are exact in the float64 that float32 input is computed in, and scaling by a
+    power of two is exact, so the conditioning itself loses nothing; the scale keeps the degree-9
+    products of `quad_to_quad` clear of overflow and underflow in float32 too. Degenerate quads are
+    replaced by the unit square (`centre` 0, `scale` 1) so that the arithmetic downstream, and its
+    gradient, stays finite (the caller zeroes their result).
     """
 
     def __init__(self, quad: Array, eps: float):
-        corners = [(quad[..., k, 0], quad[..., k, 1]) for k in range(4)]
-        finite = jnp.all(jnp.isfinite(quad), axis=(-2, -1))
-        corners = [tuple(jnp.where(jnp.isfinite(c), c, 0.0) for c in xy) for xy in corners]
+        x0, y0 = quad[..., 0, 0], quad[..., 0, 1]
+        corners = [(quad[..., k, 0] - x0, quad[..., k, 1] - y0) for k in (1, 2, 3)]
+        size2 = _sum(x * x + y * y for x, y in corners)
+        # NaN and Inf make every comparison False, so `ok` needs no separate isfinite pass.
+        threshold = _COLLINEAR_EPS_FACTOR * eps * size2
+        self.areas = _doubled_areas(*corners)
+        ok = functools.reduce(jnp.logical_and, [jnp.abs(a) > threshold for a in self.areas])
         # The homography does not depend on the conditioning, so it carries no gradient.
-        cx = jax.lax.stop_gradient(sum(x for x, _ in corners) / 4)
-        cy = jax.lax.stop_gradient(sum(y for _, y in corners) / 4)
-        spread = jax.lax.stop_gradient(
-            functools.reduce(jnp.maximum, [jnp.maximum(jnp.abs(x - cx), jnp.abs(y - cy))
-                                           for x, y in corners])
-        )
-        scale = _power_of_two_below(jnp.where(spread > 0, spread, 1.0))
+        scale = _power_of_two_below(jnp.sqrt(jax.lax.stop_gradient(jnp.where(ok, size2, 1.0))))
         inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
-        points = [((x - cx) * inv_scale, (y - cy) * inv_scale) for x, y in corners]
-        area = functools.reduce(jnp.minimum, [jnp.abs(t) for t in _doubled_triangle_areas(points)])
-        bad = ~finite | (spread <= 0) | (area <= _COLLINEAR_EPS_FACTOR * eps)
-        self.points: Quad = tuple(
-            (jnp.where(bad, sx, x), jnp.where(bad, sy, y))
-            for (x, y), (sx, sy) in zip(points, _SAFE_QUAD, strict=True)
+        # double where: the arithmetic downstream only ever sees a valid quad
+        self.points: Quad = ((0, 0),) + tuple(
+            (jnp.where(ok, x * inv_scale, sx), jnp.where(ok, y * inv_scale, sy))
+            for (x, y), (sx, sy) in zip(corners, _SAFE_POINTS, strict=True)
         )
-        self.centre = (cx, cy)
+        self.centre = (jnp.where(ok, x0, 0.0), jnp.where(ok, y0, 0.0))
         self.scale = scale
         self.inv_scale = inv_scale
-        self.degenerate = bad
+        self.degenerate = ~ok
 
 
 def _power_of_two_below(x: Array) -> Array:
@@ -171,15 +196,6 @@ def _power_of_two_below(x: Array) -> Array:
     exponent_mask = {jnp.uint32: 0x7F800000, jnp.uint64: 0x7FF0000000000000}[bits]
     as_int = jax.lax.bitcast_convert_type(x, bits)
     return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
-
-
-def _doubled_triangle_areas(quad) -> list[Array]:
-    """Signed doubled areas of the triangles (0,1,2), (1,2,3), (2,3,0), (3,0,1)."""
-    areas = []
-    for k in range(4):
-        (ax, ay), (bx, by), (cx, cy) = quad[k], quad[(k + 1) % 4], quad[(k + 2) % 4]
-        areas.append((bx - ax) * (cy - ay) - (by - ay) * (cx - ax))
-    return areas
 
 
 def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
@@ -191,9 +207,10 @@ def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
 def is_degenerate(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     """Whether a quad has no homography: three corners (numerically) collinear, or NaN/Inf.
 
-    A quad is degenerate when, after centring and scaling it to unit size, one of the four
-    triangles formed by three of its corners has doubled area at most `64·eps` of the compute
-    dtype (float32: about 7.6e-6), or any coordinate is not finite. Repeated corners are a special
+    With `p_k` the corners relative to corner 0, a quad is degenerate when one of the four
+    triangles formed by three of its corners has doubled area at most
+    `64·eps·(|p_1|² + |p_2|² + |p_3|²)`, `eps` the machine epsilon of the input's float dtype
+    (float32: 64·eps ≈ 7.6e-6), or any coordinate is NaN or Inf. Repeated corners are a special
     case of collinear ones. Works under `jit` and `vmap`.
 
     **Arguments:** `quad`, shape `(..., 4, 2)`.
@@ -220,9 +237,8 @@ def is_convex(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
 
     def convex(q):
         cond = _Conditioned(q, eps)
-        areas = _doubled_triangle_areas(cond.points)
-        positive = functools.reduce(jnp.logical_and, [t > 0 for t in areas])
-        negative = functools.reduce(jnp.logical_and, [t < 0 for t in areas])
+        positive = functools.reduce(jnp.logical_and, [a > 0 for a in cond.areas])
+        negative = functools.reduce(jnp.logical_and, [a < 0 for a in cond.areas])
         return (positive | negative) & ~cond.degenerate
 
     return widened_call(convex, q)
@@ -234,7 +250,7 @@ def check_quad(quad: Float[ArrayLike, "*batch 4 2"], name: str = "quad") -> None
     An eager helper for notebooks and scripts (it reads values, so it cannot run under `jit`; use
     `is_degenerate` there).
     """
-    q = np.asarray(quad)
+    q = np.asarray(as_points(quad, name, 4))
     bad = np.asarray(is_degenerate(q))
     if bad.any():
         index = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else ()
@@ -257,7 +273,8 @@ def _unit_square_to_quad(q: Quad) -> Mat3:
 
     The paper's `a_ij` are these entries divided by `den = b4 c5 - b5 c4`; a homography does not
     change when scaled, and leaving the division to the one normalisation at the very end keeps
-    the whole synthesis division-free, so XLA fuses it into a single pass over the batch.
+    the whole synthesis division-free. With a conditioned quad, corner 0 is the structural zero
+    and the third column is `(0, 0, den)`.
     """
     (x0, y0), (x1, y1), (x2, y2), (x3, y3) = q
     b1, b2, b3, b4, b5 = x1 - x0, x2 - x0, x3 - x0, x1 - x2, x3 - x2
@@ -271,22 +288,41 @@ def _unit_square_to_quad(q: Quad) -> Mat3:
     a12 = c1 * den + a13 * y1
     a21 = b3 * den + a23 * x3
     a22 = c3 * den + a23 * y3
-    return (a11, a21, x0 * den), (a12, a22, y0 * den), (a13, a23, den)
+    return (a11, a21, _mul(x0, den)), (a12, a22, _mul(y0, den)), (a13, a23, den)
 
 
-def _denormalise(m: Mat3, src: _Conditioned | None, dst: _Conditioned | None) -> Mat3:
-    """`N_dst⁻¹ · m · N_src` for the conditioning maps `N(p) = (p - centre) / scale`."""
+def _denormalise(m: Mat3, src, dst) -> Mat3:
+    """`N_dst⁻¹ · m · N_src` for the conditioning maps `N(p) = (p - centre) / scale`.
+
+    `src` and `dst` are anything with `centre`, `scale` and `inv_scale` (a `_Conditioned`), or
+    None for the identity.
+    """
     if dst is not None:
         s, (cx, cy) = dst.scale, dst.centre
         m = (
-            tuple(s * a + cx * w for a, w in zip(m[0], m[2], strict=True)),
-            tuple(s * a + cy * w for a, w in zip(m[1], m[2], strict=True)),
+            tuple(_sum((_mul(s, a), _mul(cx, w))) for a, w in zip(m[0], m[2], strict=True)),
+            tuple(_sum((_mul(s, a), _mul(cy, w))) for a, w in zip(m[1], m[2], strict=True)),
             m[2],
         )
     if src is not None:
         inv, (cx, cy) = src.inv_scale, src.centre
-        m = tuple((r0 * inv, r1 * inv, r2 - (r0 * inv) * cx - (r1 * inv) * cy) for r0, r1, r2 in m)
+        m = tuple(
+            (r0 * inv, r1 * inv, _sum((r2, -((r0 * inv) * cx), -((r1 * inv) * cy))))
+            for r0, r1, r2 in m
+        )
     return m  # type: ignore[return-value]
+
+
+def _normalise_scale(m: Mat3) -> Mat3:
+    """Scale so that `H[2, 2] = 1`, or so the largest entry is 1 where `H[2, 2]` is (nearly) 0."""
+    h22 = m[2][2]
+    largest = functools.reduce(jnp.maximum, [jnp.abs(v) for row in m for v in row])
+    finfo = jnp.finfo(h22.dtype)
+    usable = jnp.abs(h22) > finfo.eps * largest
+    # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
+    divisor = jnp.where(usable, h22, jnp.where(largest > finfo.tiny, largest, 1.0))
+    inverse = 1.0 / divisor
+    return tuple(tuple(v * inverse for v in row) for row in m)  # type: ignore[return-value]
 
 
 def _finish(m: Mat3, degenerate: Array) -> Array:
@@ -340,8 +376,11 @@ def quad_to_square(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
 
 def _linear_solve_normalised(src: Quad, dst: Quad) -> Mat3:
     """Paper §3, system (13): the 8×8 solve for `a = [a11, a21, a31, a12, a22, a32, a13, a23]`."""
+    like = src[1][0]
     rows_x, rows_y, rhs_x, rhs_y = [], [], [], []
     for (u, v), (x, y) in zip(src, dst, strict=True):
+        u, v, x, y = (jnp.broadcast_to(jnp.asarray(c, like.dtype), like.shape)
+                      for c in (u, v, x, y))
         zero, one = jnp.zeros_like(u), jnp.ones_like(u)
         rows_x.append(jnp.stack([u, v, one, zero, zero, zero, -u * x, -v * x], axis=-1))
         rows_y.append(jnp.stack([zero, zero, zero, u, v, one, -u * y, -v * y], axis=-1))
@@ -365,7 +404,8 @@ def quad_to_quad(
     `method="closed_form"` (default) composes the paper's §4.1 closed form without any linear
     solve: `H ∝ square_to_quad(dst) @ adjugate(square_to_quad(src))` (Heckbert 1989).
     `method="linear_solve"` solves the paper's §3 8×8 system (13) with `jnp.linalg.solve`: the
-    reference path, slower. Both condition the corners first (centre, power-of-two scale).
+    reference path, slower. Both condition the corners first (corner 0 to the origin, power-of-two
+    scale).
 
     **Arguments:**
     - `src`, `dst`: shape `(..., 4, 2)`, `(x, y)` points; their batch dims broadcast.
