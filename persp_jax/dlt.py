@@ -50,7 +50,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
 from ._checks import as_points, broadcast_batch, check_trailing, compute_dtype, widened_call
-from .synthesis import _denormalise, _finish, _unstack
+from .synthesis import Mat3, _finish, _matmul, _unstack
 
 __all__ = ["check_correspondences", "homography_from_points"]
 
@@ -62,34 +62,30 @@ __all__ = ["check_correspondences", "homography_from_points"]
 _DEGENERATE_EPS_FACTOR = 64.0
 
 
-class _Similarity(NamedTuple):
-    """The Hartley normalisation `p -> (p - centre) / scale`, in the form `synthesis._denormalise`
-    takes (`scale`, `inv_scale`, `centre`)."""
-
-    centre: tuple[Array, Array]
-    scale: Array
-    inv_scale: Array
-
-
 def _safe_sqrt(x: Array) -> Array:
     """`sqrt(x)` for `x ≥ 0` with a finite (zero) gradient at 0: double where."""
     positive = x > 0
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
-def _hartley(points: Array, weights: Array, total: Array) -> tuple[Array, _Similarity]:
+def _hartley(points: Array, weights: Array, total: Array) -> tuple[Array, Mat3, Mat3]:
     """Centre `points` `(..., N, 2)` on their weighted centroid and scale them to a weighted mean
-    distance of √2 from it. Unlike synthesis's power-of-two conditioning this scale is smooth and
-    carries gradient: the DLT fit of more than four noisy points depends on the normalisation."""
+    distance of √2 from it; also return the similarity `T` that does it and `T⁻¹`.
+
+    Unlike synthesis's conditioning, this scale is smooth and carries gradient: the DLT fit of more
+    than four noisy points depends on the normalisation.
+    """
     centre = jnp.sum(weights[..., None] * points, axis=-2) / total[..., None]
     centred = points - centre[..., None, :]
     radius = _safe_sqrt(jnp.sum(centred * centred, axis=-1))
     mean_radius = jnp.sum(weights * radius, axis=-1) / total
     # all points at one place: any scale keeps the arithmetic finite (the set is flagged)
     mean_radius = jnp.where(mean_radius > jnp.finfo(points.dtype).tiny, mean_radius, 1.0)
-    inv_scale = np.sqrt(2.0) / mean_radius
-    similarity = _Similarity((centre[..., 0], centre[..., 1]), 1.0 / inv_scale, inv_scale)
-    return centred * inv_scale[..., None, None], similarity
+    s = np.sqrt(2.0) / mean_radius
+    cx, cy = centre[..., 0], centre[..., 1]
+    forward = ((s, 0, -s * cx), (0, s, -s * cy), (0, 0, 1))
+    inverse = ((1 / s, 0, cx), (0, 1 / s, cy), (0, 0, 1))
+    return centred * s[..., None, None], forward, inverse  # type: ignore[return-value]
 
 
 def _normal_matrix(src: Array, dst: Array, weights: Array) -> Array:
@@ -179,8 +175,8 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
     dst = jnp.where(jnp.isfinite(dst), dst, 0.0)
     weights = jnp.where((finite & weights_ok)[..., None], weights, 1.0)
     total = jnp.sum(weights, axis=-1)
-    src_n, src_similarity = _hartley(src, weights, total)
-    dst_n, dst_similarity = _hartley(dst, weights, total)
+    src_n, src_forward, _ = _hartley(src, weights, total)
+    dst_n, _, dst_inverse = _hartley(dst, weights, total)
     vector, eigenvalues = _smallest_eigenpair(_normal_matrix(src_n, dst_n, weights))
     tolerance = max((_DEGENERATE_EPS_FACTOR * eps) ** 2,
                     _DEGENERATE_EPS_FACTOR * float(jnp.finfo(src.dtype).eps))
@@ -193,7 +189,8 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
         undetermined=eigenvalues[..., 1] <= tolerance * eigenvalues[..., -1],
     )
     h = _unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
-    return _finish(_denormalise(h, src_similarity, dst_similarity), diagnosis.any()), diagnosis
+    h = _matmul(dst_inverse, _matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
+    return _finish(h, diagnosis.any()), diagnosis
 
 
 def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:

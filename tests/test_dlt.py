@@ -14,7 +14,7 @@ import persp_jax as pj
 H_TRUE = np.array([[1.1, 0.12, 5.0], [0.04, 0.92, -3.0], [8e-4, -1.2e-3, 1.0]])
 
 
-def _noisy(rng, n=20, sigma=0.5, batch=()):
+def _noisy(rng, n=12, sigma=0.5, batch=()):
     src = rng.uniform(0, 200, batch + (n, 2))
     dst = np.asarray(pj.transform_points(H_TRUE, src)) + rng.normal(0, sigma, batch + (n, 2))
     return src, dst
@@ -30,7 +30,15 @@ def noisy():
     return _noisy(np.random.default_rng(0))
 
 
+# Jitted once and reused: every new shape costs a compilation of the fit (about a second).
 fit = jax.jit(pj.homography_from_points, static_argnames="return_valid")
+
+
+@jax.jit
+def grad_fit(src, dst, weights, cotangent):
+    """Gradients of `<H, cotangent>` w.r.t. src, dst and weights."""
+    return jax.grad(lambda *a: jnp.sum(pj.homography_from_points(*a) * cotangent),
+                    argnums=(0, 1, 2))(src, dst, weights)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -39,17 +47,16 @@ fit = jax.jit(pj.homography_from_points, static_argnames="return_valid")
 
 
 def test_shapes_batching_vmap_jit():
-    src, dst = _noisy(np.random.default_rng(1), n=7, batch=(2, 3))
-    weights = np.random.default_rng(2).uniform(0.5, 2.0, (3, 7))  # broadcasts over the 2
-    h = pj.homography_from_points(src, dst, weights)
+    src, dst = _noisy(np.random.default_rng(1), batch=(2, 3))
+    weights = np.random.default_rng(2).uniform(0.5, 2.0, (3, 12))  # broadcasts over the 2
+    h = pj.homography_from_points(src, dst, weights)  # eager
     assert h.shape == (2, 3, 3, 3)
-    one = pj.homography_from_points(src[1, 2], dst[1, 2], weights[2])
-    np.testing.assert_allclose(h[1, 2], one, rtol=1e-10, atol=1e-12)
+    for i, j in ((0, 0), (1, 2)):  # `fit` is jitted
+        np.testing.assert_allclose(h[i, j], fit(src[i, j], dst[i, j], weights[j]),
+                                   rtol=1e-10, atol=1e-12)
     vmapped = jax.vmap(jax.vmap(pj.homography_from_points, (0, 0, 0)), (0, 0, None))(
         src, dst, weights)
     np.testing.assert_allclose(vmapped, h, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(jax.jit(pj.homography_from_points)(src, dst, weights), h,
-                               rtol=1e-10, atol=1e-12)
     h2, valid = pj.homography_from_points(src, dst[0], return_valid=True)  # dst broadcast
     assert h2.shape == (2, 3, 3, 3) and valid.shape == (2, 3) and bool(valid.all())
 
@@ -65,9 +72,8 @@ def test_dtypes(noisy):
     assert h16.dtype == jnp.float16
     hint = pj.homography_from_points(np.round(src).astype(np.int32), np.round(dst).astype(np.int32))
     assert jnp.issubdtype(hint.dtype, jnp.floating)
-    g32 = jax.grad(lambda s: pj.homography_from_points(s, dst.astype(np.float32))[0, 2])(
-        src.astype(np.float32))
-    assert g32.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(g32)))
+    g32 = grad_fit(src, dst, np.ones(12, np.float32), np.ones((3, 3)))
+    assert all(g.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(g))) for g in g32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -81,21 +87,22 @@ def test_four_points_equal_quad_to_quad(seed):
     src = np.array([[0, 0], [1, 0], [1, 1], [0, 1.0]]) * rng.uniform(50, 500) + rng.uniform(
         -100, 100, (4, 2))
     dst = src + rng.normal(0, 20, (4, 2)) + rng.uniform(-300, 300, 2)
-    np.testing.assert_allclose(fit(src, dst), pj.quad_to_quad(src, dst), rtol=0, atol=1e-8)
+    np.testing.assert_allclose(fit(src, dst, np.ones(4)), pj.quad_to_quad(src, dst), rtol=0,
+                               atol=1e-8)
 
 
 def test_exact_points_recover_homography():
-    src = np.random.default_rng(3).uniform(-50, 400, (12, 2))
+    src = np.random.default_rng(3).uniform(-50, 400, (12, 2))  # the shape of `noisy`
     dst = np.asarray(pj.transform_points(H_TRUE, src))
-    np.testing.assert_allclose(fit(src, dst), H_TRUE, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(fit(src, dst, np.ones(12)), H_TRUE, rtol=1e-10, atol=1e-12)
 
 
 def test_zero_h22_stays_finite_and_maps_points():
     # H[2, 2] = 0: the origin of src maps to infinity
     h_true = np.array([[1.0, 0.2, 3.0], [0.1, 1.0, 2.0], [0.01, 0.02, 0.0]])
-    src = np.array([[10, 20], [60, 15], [70, 80], [15, 70], [40, 40.0]])
+    src = np.array([[10, 20], [60, 15], [70, 80], [15, 70], [40, 40], [30, 55.0]])
     dst = np.asarray(pj.transform_points(h_true, src))
-    h, valid = fit(src, dst, return_valid=True)
+    h, valid = pj.homography_from_points(src, dst, return_valid=True)
     # the eigenvector leaves H[2, 2] at rounding level, not exactly 0: the scale is then large
     assert bool(valid) and np.all(np.isfinite(h))
     np.testing.assert_allclose(pj.transform_points(h, src), dst, rtol=1e-9)
@@ -106,15 +113,25 @@ def test_zero_h22_stays_finite_and_maps_points():
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("sigma", [0.3, 2.0])
-def test_reprojection_residual_matches_opencv(sigma):
+@pytest.fixture(scope="module")
+def noisy_batch():
+    """Four noisy sets of 12 correspondences, noise sigma 0.3, 0.3, 2 and 2 px."""
+    rng = np.random.default_rng(4)
+    src, dst = _noisy(rng, sigma=0.0, batch=(4,))
+    dst = dst + rng.normal(size=dst.shape) * np.array([0.3, 0.3, 2.0, 2.0])[:, None, None]
+    return src, dst, rng.uniform(0.1, 2.0, (4, 12))
+
+
+def test_reprojection_residual_matches_opencv(noisy_batch):
     # OpenCV refines the DLT by Levenberg-Marquardt on the reprojection error, so it is the lower
     # bound; the normalised DLT must come within 1 % of it.
-    for seed in range(4):
-        src, dst = _noisy(np.random.default_rng(20 + seed), n=25, sigma=sigma)
-        h_cv, _ = cv2.findHomography(src, dst, method=0)
-        ours, theirs = _rms(fit(src, dst), src, dst), _rms(h_cv, src, dst)
-        assert ours <= 1.01 * theirs, (seed, ours, theirs)
+    src, dst, _ = noisy_batch
+    h = fit(src, dst, np.ones((4, 12)))
+    for k in range(4):
+        h_cv, _ = cv2.findHomography(src[k], dst[k], method=0)
+        ours, theirs = _rms(h[k], src[k], dst[k]), _rms(h_cv, src[k], dst[k])
+        assert ours <= 1.01 * theirs, (k, ours, theirs)
+        assert ours >= 0.999 * theirs  # and it is not better than the optimum: a sanity check
 
 
 def _kornia(src, dst, weights=None):
@@ -122,30 +139,25 @@ def _kornia(src, dst, weights=None):
         src, dst, weights=weights, solver="svd")
 
 
-def test_values_match_kornia():
-    rng = np.random.default_rng(4)
-    src, dst = _noisy(rng, n=15, sigma=1.0, batch=(3,))
-    weights = rng.uniform(0.1, 2.0, (3, 15))
-    for w in (None, weights):
-        theirs = _kornia(torch.from_numpy(src), torch.from_numpy(dst),
-                         None if w is None else torch.from_numpy(w)).numpy()
-        np.testing.assert_allclose(pj.homography_from_points(src, dst, w), theirs,
-                                   rtol=1e-6, atol=1e-9)
+def test_values_match_kornia(noisy_batch):
+    src, dst, weights = noisy_batch
+    for w in (np.ones((4, 12)), weights):
+        theirs = _kornia(torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(w))
+        np.testing.assert_allclose(fit(src, dst, w), theirs.numpy(), rtol=1e-6, atol=1e-9)
+    unweighted = _kornia(torch.from_numpy(src), torch.from_numpy(dst)).numpy()
+    np.testing.assert_allclose(fit(src, dst, np.ones((4, 12))), unweighted, rtol=1e-6, atol=1e-9)
 
 
-def test_gradients_match_kornia():
-    rng = np.random.default_rng(5)
-    src, dst = _noisy(rng, n=10, sigma=1.0, batch=(2,))
-    cotangent = rng.normal(size=(2, 3, 3))
+def test_gradients_match_kornia(noisy_batch):
+    src, dst, weights = noisy_batch
+    cotangent = np.random.default_rng(5).normal(size=(4, 3, 3))
     s, d = torch.tensor(src, requires_grad=True), torch.tensor(dst, requires_grad=True)
-    (_kornia(s, d) * torch.from_numpy(cotangent)).sum().backward()
-
-    def loss(src, dst):
-        return jnp.sum(pj.homography_from_points(src, dst) * cotangent)
-
-    g_src, g_dst = jax.grad(loss, argnums=(0, 1))(src, dst)
+    w = torch.tensor(weights, requires_grad=True)
+    (_kornia(s, d, w) * torch.from_numpy(cotangent)).sum().backward()
+    g_src, g_dst, g_w = grad_fit(src, dst, weights, cotangent)
     np.testing.assert_allclose(g_src, s.grad.numpy(), rtol=1e-5, atol=1e-9)
     np.testing.assert_allclose(g_dst, d.grad.numpy(), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(g_w, w.grad.numpy(), rtol=1e-5, atol=1e-9)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -156,32 +168,33 @@ def test_gradients_match_kornia():
 def test_weights(noisy):
     src, dst = noisy
     n = src.shape[0]
-    unweighted = fit(src, dst)
+    unweighted = fit(src, dst, np.ones(n))
     np.testing.assert_allclose(fit(src, dst, np.full(n, 3.7)), unweighted, rtol=1e-10)
     weights = np.ones(n)
-    weights[[2, 5, 11]] = 0.0
+    weights[[2, 5, 11]] = 0.0  # dropped: 9 points left
     keep = weights > 0
-    np.testing.assert_allclose(fit(src, dst, weights), fit(src[keep], dst[keep]),
+    np.testing.assert_allclose(fit(src, dst, weights), fit(src[keep], dst[keep], weights[keep]),
                                rtol=1e-10, atol=1e-13)
     relative = np.random.default_rng(6).uniform(0.1, 1.0, n)
     np.testing.assert_allclose(fit(src, dst, relative), fit(src, dst, 5 * relative), rtol=1e-10)
 
 
-def test_check_grads_float64():
-    src, dst = _noisy(np.random.default_rng(7), n=6, sigma=2.0)
-    weights = np.random.default_rng(8).uniform(0.5, 1.5, 6)
-    check_grads(lambda s, d, w: pj.homography_from_points(s, d, w), (src, dst, weights),
-                order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
+def _symmetric_set():
+    """Three concentric squares (12 points) mapped to themselves scaled: 4-fold symmetry gives
+    repeated large eigenvalues of the normal matrix, where JAX's own `eigh` gradient is NaN."""
+    square = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1.0]])
+    src = np.concatenate([square, 2 * square, 3.5 * square[:, ::-1] * [1, -1]])
+    return src, 3 * src + 1
 
 
-def test_gradient_of_symmetric_set_is_finite():
-    # a square to a square: repeated large eigenvalues of the normal matrix (JAX's eigh rule -> NaN)
-    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]])
-    g = jax.grad(lambda s: jnp.sum(pj.homography_from_points(s, 3 * square)))(square)
-    assert np.all(np.isfinite(g))
-    g4 = jax.grad(lambda s: jnp.sum(pj.homography_from_points(s, 3 * square[:4])))(square[:4])
-    np.testing.assert_allclose(g4, jax.grad(lambda s: jnp.sum(pj.quad_to_quad(s, 3 * square[:4])))(
-        square[:4]), atol=1e-8)
+@pytest.mark.parametrize("case", ["noisy", "symmetric"])
+def test_check_grads_float64(case):
+    if case == "noisy":
+        src, dst = _noisy(np.random.default_rng(7), sigma=2.0)
+    else:
+        src, dst = _symmetric_set()
+    weights = np.random.default_rng(8).uniform(0.5, 1.5, 12) if case == "noisy" else np.ones(12)
+    check_grads(fit, (src, dst, weights), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -208,12 +221,11 @@ def test_degenerate_sets_are_flagged_zero_and_have_finite_gradients():
     dst = np.stack([_DEGENERATE[k][1] for k in names] + [_GOOD * 2 + 1])
     weights = np.stack([np.ones(6) if _DEGENERATE[k][2] is None else _DEGENERATE[k][2]
                         for k in names] + [np.ones(6)])
-    h, valid = fit(src, dst, weights, return_valid=True)
+    h, valid = pj.homography_from_points(src, dst, weights, return_valid=True)
     flags = dict(zip(names + ["good"], valid.tolist(), strict=True))
     assert flags == dict.fromkeys(names, False) | {"good": True}
     np.testing.assert_array_equal(h[:-1], 0.0)
-    grads = jax.jit(jax.grad(lambda s, d, w: jnp.sum(pj.homography_from_points(s, d, w) ** 2),
-                             argnums=(0, 1, 2)))(src, dst, weights)
+    grads = grad_fit(src, dst, weights, np.ones((3, 3)))
     for g in grads:
         assert np.all(np.isfinite(g))
         np.testing.assert_array_equal(g[:-1], 0.0)
@@ -227,9 +239,9 @@ def test_check_correspondences_raises(name):
 
 
 def test_check_correspondences_names_batch_index():
-    src = np.stack([_GOOD, _LINE])
-    with pytest.raises(ValueError, match=r"batch index \(1,\).*collinear"):
-        pj.check_correspondences(src, _GOOD)
+    src = np.stack([_GOOD, _GOOD, _GOOD * 2, _LINE, _GOOD, _GOOD, _GOOD, _GOOD, _GOOD])
+    with pytest.raises(ValueError, match=r"batch index \(3,\).*collinear in `src`"):
+        pj.check_correspondences(src, _GOOD, np.ones((9, 6)))  # the shape tested above
     pj.check_correspondences(_GOOD, _GOOD * 2 + 1)  # no error
 
 
