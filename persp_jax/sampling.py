@@ -42,13 +42,6 @@ Padding = Literal["zeros", "border", "reflection", "fill"]
 # The bicubic kernel's parameter: OpenCV's INTER_CUBIC and torch's grid_sample use a = -0.75.
 _CUBIC_A = -0.75
 
-# Coordinates are clipped to [-_MARGIN, size - 1 + _MARGIN] before the taps are formed (except for
-# reflection): beyond that band every tap of every kernel lies outside the image, so the value
-# (zeros, fill, or the clamped border) is constant there and the clip changes nothing, while it
-# keeps floor() far from integer overflow for huge coordinates.
-_MARGIN = 3.0
-
-
 def sampling_dtypes(image_dtype, *coordinate_dtypes) -> tuple[np.dtype, np.dtype]:
     """The (compute, return) dtypes of sampling an image of `image_dtype`.
 
@@ -85,81 +78,75 @@ def _cubic_weights(t: Array) -> tuple[list[Array], list[Array]]:
     return [w0, w1, w2, w3], [d0, d1, -d2, -d3]
 
 
-def _reflect_index(i: Array, size: int) -> Array:
-    """Reflect integer tap indices about the first and last pixel centres (period 2(size-1))."""
-    if size == 1:
-        return jnp.zeros_like(i)
-    period = 2 * (size - 1)
-    m = jnp.mod(i, period)
-    return jnp.where(m >= size, period - m, m)
+# Per mode: the offsets of the taps from `floor(x)` (`round(x)` for nearest), and the band
+# `[-BAND, size - 1 + BAND]` outside which every tap of a zeros/border image reads the same value
+# (0 or the edge pixel), so that clipping coordinates to it changes no value.
+_TAP_OFFSETS = {"nearest": (0,), "bilinear": (0, 1), "bicubic": (-1, 0, 1, 2)}
+_BAND = {"nearest": 1, "bilinear": 1, "bicubic": 2}
 
 
-class _AxisTaps:
-    """Taps along one axis: `index[k]` (in range), `weight[k]` (masked for zeros padding) and
-    `dweight[k]` = d weight[k] / d coordinate."""
-
-    def __init__(self, coord: Array, size: int, mode: str, padding: str, derivative: bool):
-        if mode == "nearest":
-            # round half to even, as torch's grid_sample (nearbyint)
-            base, offsets = jnp.round(coord), (0,)
-            weights = [jnp.ones_like(coord)]
-            dweights = [jnp.zeros_like(coord)]
-        else:
-            base = jnp.floor(coord)
-            t = coord - base
-            if mode == "bilinear":
-                one = jnp.ones_like(t)
-                offsets, weights, dweights = (0, 1), [1 - t, t], [-one, one]
-            else:
-                offsets = (-1, 0, 1, 2)
-                weights, dweights = _cubic_weights(t)
-        base = base.astype(jnp.int32)
-        self.index, self.weight, self.dweight = [], [], []
-        for off, w, dw in zip(offsets, weights, dweights, strict=True):
-            i = base + off
-            if padding == "reflection":
-                i = _reflect_index(i, size)
-            elif padding == "zeros":
-                inside = (i >= 0) & (i < size)
-                w = jnp.where(inside, w, 0.0)
-                dw = jnp.where(inside, dw, 0.0)
-                i = jnp.clip(i, 0, size - 1)
-            else:  # border
-                i = jnp.clip(i, 0, size - 1)
-            self.index.append(i)
-            self.weight.append(w)
-            self.dweight.append(dw if derivative else None)
+def _pad_width(mode: str) -> int:
+    """Pixels of padding so that every tap of a coordinate inside the band is in the image."""
+    offsets = _TAP_OFFSETS[mode]
+    return _BAND[mode] + max(-offsets[0], offsets[-1])
 
 
-def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, derivative: bool):
-    """Value (and d/dx, d/dy if `derivative`) of the interpolant of `image` (H, W, C) at (x, y).
+def _axis_weights(coord: Array, mode: str, derivative: bool):
+    """`(base, weights, dweights)` along one axis: taps at `base + _TAP_OFFSETS[mode]`."""
+    if mode == "nearest":
+        # round half to even, as torch's grid_sample (nearbyint)
+        base = jnp.round(coord)
+        return base, [jnp.ones_like(coord)], [jnp.zeros_like(coord)]
+    base = jnp.floor(coord)
+    t = coord - base
+    if mode == "bilinear":
+        one = jnp.ones_like(t)
+        return base, [1 - t, t], [-one, one]
+    weights, dweights = _cubic_weights(t)
+    return base, weights, (dweights if derivative else None)
 
-    `padding` is "zeros", "border" or "reflection" here ("fill" is built on "zeros" by the
-    caller). Shapes: x, y `S`; results `S + (C,)`. Gathers are flat-index row gathers from the
-    `(H*W, C)` view, promised in bounds (every index has been clipped or reflected into range).
+
+def _interpolate(padded: Array, x: Array, y: Array, mode: str, derivative: bool):
+    """Value (and d/dx, d/dy if `derivative`) of the interpolant of `padded` (Hp, Wp, C) at (x, y).
+
+    Coordinates are in the padded image's frame and every tap is promised to lie inside it (the
+    caller clipped or reflected them). One gather reads the whole `K × K` window of taps of each
+    point from the `(Hp, Wp·C)` view, as `K` rows of `K·C` contiguous values. Shapes: x, y `S`;
+    results `S + (C,)`.
     """
-    height, width, _ = image.shape
-    flat = image.reshape(height * width, image.shape[-1])
-    tx = _AxisTaps(x, width, mode, padding, derivative)
-    ty = _AxisTaps(y, height, mode, padding, derivative)
-    value = dvdx = dvdy = None
-    for iy, wy, dwy in zip(ty.index, ty.weight, ty.dweight, strict=True):
-        row_value = row_dx = None
-        row_start = iy * width
-        for ix, wx, dwx in zip(tx.index, tx.weight, tx.dweight, strict=True):
-            tap = flat.at[row_start + ix].get(mode="promise_in_bounds")
-            row_value = _acc(row_value, wx[..., None] * tap)
-            if derivative:
-                row_dx = _acc(row_dx, dwx[..., None] * tap)
-        value = _acc(value, wy[..., None] * row_value)
-        if derivative:
-            dvdx = _acc(dvdx, wy[..., None] * row_dx)
-            dvdy = _acc(dvdy, dwy[..., None] * row_value)
+    _, wp, channels = padded.shape
+    offsets = _TAP_OFFSETS[mode]
+    k = len(offsets)
+    bx, wx, dwx = _axis_weights(x, mode, derivative)
+    by, wy, dwy = _axis_weights(y, mode, derivative)
+    starts = jnp.stack([
+        by.astype(jnp.int32) + offsets[0],
+        (bx.astype(jnp.int32) + offsets[0]) * channels,
+    ], axis=-1)
+    dims = jax.lax.GatherDimensionNumbers(
+        offset_dims=(x.ndim, x.ndim + 1), collapsed_slice_dims=(), start_index_map=(0, 1)
+    )
+    window = jax.lax.gather(
+        padded.reshape(padded.shape[0], wp * channels), starts, dims,
+        slice_sizes=(k, k * channels), mode="promise_in_bounds",
+    ).reshape(x.shape + (k, k, channels))
+    rows = [_combine(wx, window[..., r, :, :]) for r in range(k)]  # each S + (C,)
+    value = _combine(wy, rows)
+    if not derivative:
+        return value, None, None
+    dvdx = _combine(wy, [_combine(dwx, window[..., r, :, :]) for r in range(k)])
+    dvdy = _combine(dwy, rows)
+    # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
+    # materialising the gathered window for three separate loops (measured 1.3x faster)
+    value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
     return value, dvdx, dvdy
 
 
-def _acc(total, term):
-    return term if total is None else total + term
+def _combine(weights: list[Array], taps) -> Array:
+    """`Σ_k weights[k][..., None] · taps[k]`, for taps given as a list or along axis -2."""
+    terms = [w[..., None] * (taps[k] if isinstance(taps, list) else taps[..., k, :])
+             for k, w in enumerate(weights)]
+    return functools.reduce(jnp.add, terms)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,33 +154,60 @@ def _acc(total, term):
 # ---------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
-def _sample_core(image: Array, x: Array, y: Array, mode: str, padding: str) -> Array:
-    return _interpolate(image, x, y, mode, padding, derivative=False)[0]
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
+def _sample_core(padded: Array, x: Array, y: Array, mode: str) -> Array:
+    return _interpolate(padded, x, y, mode, derivative=False)[0]
 
 
 def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
 
-def _sample_core_jvp(mode, padding, primals, tangents):
-    image, x, y = primals
-    t_image, t_x, t_y = tangents
+def _sample_core_jvp(mode, primals, tangents):
+    padded, x, y = primals
+    t_padded, t_x, t_y = tangents
     wants_xy = mode != "nearest" and not (_is_zero(t_x) and _is_zero(t_y))
-    value, dvdx, dvdy = _interpolate(image, x, y, mode, padding, derivative=wants_xy)
+    value, dvdx, dvdy = _interpolate(padded, x, y, mode, derivative=wants_xy)
     t_out = jnp.zeros_like(value)
     if wants_xy:
-        if not _is_zero(t_x):
-            t_out = t_out + dvdx * t_x[..., None]
-        if not _is_zero(t_y):
-            t_out = t_out + dvdy * t_y[..., None]
-    if not _is_zero(t_image):
-        # linear in the image: JAX transposes these gathers into a scatter-add
-        t_out = t_out + _interpolate(t_image, x, y, mode, padding, derivative=False)[0]
+        # channel by channel, not `dvdx * t_x[..., None]`: the transpose of that broadcast is a
+        # reduction over the channel axis, which XLA:CPU runs an order of magnitude slower than
+        # the C plain adds that the transpose of this stack becomes
+        terms = [_channel_products(d, t) for d, t in ((dvdx, t_x), (dvdy, t_y)) if not _is_zero(t)]
+        t_out = t_out + functools.reduce(jnp.add, terms)
+    if not _is_zero(t_padded):
+        # linear in the image: JAX transposes this gather into a scatter-add
+        t_out = t_out + _interpolate(t_padded, x, y, mode, derivative=False)[0]
     return value, t_out
 
 
 _sample_core.defjvp(_sample_core_jvp, symbolic_zeros=True)
+
+
+def _channel_products(derivative: Array, tangent: Array) -> Array:
+    return jnp.stack([derivative[..., c] * tangent for c in range(derivative.shape[-1])], axis=-1)
+
+
+def _reflect_coordinate(c: Array, size: int) -> Array:
+    """Reflect real coordinates about the first and last pixel centres into `[0, size - 1]`.
+
+    The interpolant of the reflected image is symmetric about both centres, so sampling it at the
+    reflected coordinate gives exactly what tap-by-tap reflection (torch's rule) gives.
+    """
+    if size == 1:
+        return jnp.zeros_like(c)
+    period = 2 * (size - 1)
+    m = jnp.mod(c, period)
+    return jnp.where(m > size - 1, period - m, m)
+
+
+def _pad_image(img: Array, padding: str, width: int) -> Array:
+    if padding == "zeros":
+        return jnp.pad(img, ((width, width), (width, width), (0, 0)))
+    if padding == "border" or min(img.shape[:2]) == 1:
+        return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="edge")
+    # numpy's "reflect" (edge pixel not repeated) is the reflection about the pixel centres
+    return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="reflect")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -277,14 +291,15 @@ def sample(
     # double where: the non-finite coordinates are replaced before any arithmetic touches them
     xs, ys = jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)
     if padding == "reflection":
-        xs = jnp.mod(xs, 2 * (width - 1)) if width > 1 else jnp.zeros_like(xs)
-        ys = jnp.mod(ys, 2 * (height - 1)) if height > 1 else jnp.zeros_like(ys)
+        xs, ys = _reflect_coordinate(xs, width), _reflect_coordinate(ys, height)
     else:
-        xs = jnp.clip(xs, -_MARGIN, width - 1 + _MARGIN)
-        ys = jnp.clip(ys, -_MARGIN, height - 1 + _MARGIN)
+        band = _BAND[mode]
+        xs = jnp.clip(xs, -band, width - 1 + band)
+        ys = jnp.clip(ys, -band, height - 1 + band)
 
-    core_padding = "zeros" if padding == "fill" else padding
-    values = _sample_core(img, xs, ys, mode, core_padding)
+    pad = _pad_width(mode)
+    padded = _pad_image(img, "zeros" if padding == "fill" else padding, pad)
+    values = _sample_core(padded, xs + pad, ys + pad, mode)
     nothing = jnp.zeros((), dtype)
     if padding == "fill":
         fill = _fill_vector(fill_value, img.shape[-1], dtype)
@@ -306,5 +321,8 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
 
 def _coverage(coord: Array, size: int, mode: str) -> Array:
     """Σ of the interpolation weights of the taps inside `[0, size-1]` along one axis."""
-    taps = _AxisTaps(coord, size, mode, "zeros", derivative=False)
-    return functools.reduce(jnp.add, taps.weight)
+    base, weights, _ = _axis_weights(coord, mode, derivative=False)
+    return functools.reduce(jnp.add, [
+        jnp.where((base + off >= 0) & (base + off <= size - 1), w, 0.0)
+        for off, w in zip(_TAP_OFFSETS[mode], weights, strict=True)
+    ])

@@ -1,0 +1,254 @@
+"""Tests of `persp_jax.sampling.sample`: known values, references, gradients, dtypes, errors."""
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from jax.test_util import check_grads
+
+from persp_jax.sampling import MODES, PADDINGS
+from persp_jax.sampling import sample as _sample
+
+# jitted once per (mode, padding): eager dispatch of the many small ops would dominate the runtime
+sample = jax.jit(_sample, static_argnames=("mode", "padding"))
+
+RNG = np.random.default_rng(0)
+IMAGE = RNG.random((7, 9, 3))  # float64
+# points inside, on the border, outside by less than a pixel, and far outside
+X = np.concatenate([RNG.uniform(-2.5, 10.5, 60), [0.0, 8.0, 3.0, -0.5, 8.5, -40.0, 1e7]])
+Y = np.concatenate([RNG.uniform(-2.5, 8.5, 60), [0.0, 6.0, 6.0, 2.0, -0.25, 3.0, 2.0]])
+
+
+def _torch_grid_sample(image, x, y, mode, padding, fill=None):
+    """Reference: torch's grid_sample, align_corners=True, on an (H, W, C) float64 image."""
+    h, w, _ = image.shape
+    img = torch.from_numpy(np.ascontiguousarray(image.transpose(2, 0, 1)))[None]
+    gx = 2 * x / (w - 1) - 1
+    gy = 2 * y / (h - 1) - 1
+    grid = torch.from_numpy(np.stack([gx, gy], -1))[None, None]
+    torch_padding = "zeros" if padding == "fill" else padding
+    out = F.grid_sample(img, grid, mode=mode, padding_mode=torch_padding, align_corners=True)
+    out = out[0, :, 0].numpy().T
+    if padding == "fill":
+        ones = F.grid_sample(torch.ones_like(img), grid, mode=mode, padding_mode="zeros",
+                             align_corners=True)[0, :, 0].numpy().T
+        out = out + (1 - ones) * fill
+    return out
+
+
+def _exact_bilinear(image, x, y, padding, fill=0.0):
+    """Independent float64 bilinear reference, tap by tap."""
+    h, w, c = image.shape
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - x0, y - y0
+    out = np.zeros(x.shape + (c,))
+    for dy, wy in ((0, 1 - fy), (1, fy)):
+        for dx, wx in ((0, 1 - fx), (1, fx)):
+            iy, ix = y0 + dy, x0 + dx
+            inside = (iy >= 0) & (iy < h) & (ix >= 0) & (ix < w)
+            if padding == "border":
+                iy, ix = np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)
+                tap = image[iy, ix]
+            elif padding == "reflection":
+                def reflect(i, n):
+                    m = np.mod(i, 2 * (n - 1))
+                    return np.where(m >= n, 2 * (n - 1) - m, m)
+                tap = image[reflect(iy, h), reflect(ix, w)]
+            else:
+                tap = image[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)]
+                outside = fill if padding == "fill" else 0.0
+                tap = np.where(inside[:, None], tap, outside)
+            out += (wy * wx)[:, None] * tap
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Known values and references
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS))
+def test_integer_centres_are_pixels(mode, padding):
+    i, j = np.meshgrid(np.arange(7), np.arange(9), indexing="ij")
+    values, valid = sample(IMAGE, j.astype(float), i.astype(float), mode=mode, padding=padding)
+    np.testing.assert_allclose(values, IMAGE, rtol=0, atol=1e-14)
+    assert bool(valid.all())
+
+
+@pytest.mark.parametrize("padding", PADDINGS)
+def test_bilinear_matches_exact_reference(padding):
+    fill = np.array([0.25, -1.0, 2.0])
+    values, _ = sample(IMAGE, X, Y, padding=padding, fill_value=fill)
+    np.testing.assert_allclose(values, _exact_bilinear(IMAGE, X, Y, padding, fill), atol=1e-12)
+
+
+@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS))
+def test_matches_torch_grid_sample(mode, padding):
+    # torch's grid_sample works in normalised coordinates: keep the far-away points moderate
+    x, y = X[:-1], Y[:-1]
+    if mode == "nearest":  # keep away from exact .5 ties, where rounding of the normalised
+        x, y = x + 1e-3, y + 1e-3  # coordinate in torch decides
+    fill = np.array([0.5, 0.0, -0.5])
+    values, _ = sample(IMAGE, x, y, mode=mode, padding=padding, fill_value=fill)
+    expected = _torch_grid_sample(IMAGE, x, y, mode, padding, fill)
+    np.testing.assert_allclose(values, expected, atol=1e-10)
+
+
+def test_valid_mask_is_rectangle_of_centres():
+    _, valid = sample(IMAGE, X, Y)
+    expected = (X >= 0) & (X <= 8) & (Y >= 0) & (Y <= 6)
+    np.testing.assert_array_equal(valid, expected)
+
+
+def test_grayscale_and_scalar_shapes():
+    gray = IMAGE[..., 0]
+    values, valid = sample(gray, X.reshape(1, -1, 1), Y.reshape(1, -1, 1))
+    assert values.shape == (1, X.size, 1) and valid.shape == (1, X.size, 1)
+    colour, _ = sample(IMAGE, X.reshape(1, -1, 1), Y.reshape(1, -1, 1))
+    np.testing.assert_allclose(values, colour[..., 0])
+    v, m = sample(IMAGE, 2.0, 3.0)
+    assert v.shape == (3,) and m.shape == ()
+
+
+def test_one_pixel_wide_image():
+    column = IMAGE[:, :1]
+    for padding in PADDINGS:
+        values, _ = sample(column, np.zeros(5), np.arange(5.0), padding=padding)
+        np.testing.assert_allclose(values, column[:5, 0], atol=1e-14)
+
+
+# ---------------------------------------------------------------------------------------------
+# Edge behaviour: non-finite and huge coordinates
+# ---------------------------------------------------------------------------------------------
+
+
+def test_non_finite_coordinates_are_invalid_and_nan_free():
+    x = jnp.array([jnp.nan, jnp.inf, -jnp.inf, 2.0, 1e30])
+    y = jnp.array([1.0, 1.0, 1.0, jnp.nan, -1e30])
+    for padding in PADDINGS:
+        values, valid = sample(IMAGE, x, y, padding=padding, fill_value=0.5)
+        assert np.isfinite(values).all()
+        np.testing.assert_array_equal(valid, False)
+        nothing = 0.5 if padding == "fill" else 0.0
+        np.testing.assert_allclose(values[:4], nothing)
+
+    @jax.jit
+    def loss(image, x, y):
+        return sum(_sample(image, x, y, padding=padding, mode=mode)[0].sum()
+                   for padding, mode in (("zeros", "bicubic"), ("border", "bilinear"),
+                                         ("reflection", "bilinear"), ("fill", "bilinear")))
+
+    grads = jax.grad(loss, argnums=(0, 1, 2))(IMAGE, x, y)
+    for g in grads:
+        assert np.isfinite(g).all()
+    np.testing.assert_allclose(grads[1][:4], 0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Gradients
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "bicubic"])
+def test_check_grads_image_and_coordinates(mode):
+    # away from integer coordinates, where the interpolant is smooth; all paddings in one function
+    # so that each derivative is compiled once
+    x, y = X[:30] + 0.013, Y[:30] + 0.021
+
+    def f(image, x, y):
+        return jnp.stack([
+            _sample(image, x, y, mode=mode, padding=padding, fill_value=0.3)[0]
+            for padding in PADDINGS
+        ])
+
+    check_grads(jax.jit(f), (IMAGE, x, y), order=1, modes=["fwd", "rev"], eps=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "bicubic"])
+def test_gradient_at_integer_positions_is_right_derivative(mode):
+    x = jnp.arange(1.0, 7.0)
+    y = jnp.full(6, 3.0)
+    grad = jax.vmap(jax.grad(lambda x, y: sample(IMAGE, x, y, mode=mode)[0][0]))(x, y)
+    h = 1e-7
+    right = (sample(IMAGE, x + h, y, mode=mode)[0][:, 0] - sample(IMAGE, x, y, mode=mode)[0][:, 0])
+    np.testing.assert_allclose(grad, right / h, rtol=1e-5, atol=1e-6)
+    assert np.all(np.abs(grad) > 0)
+
+
+def test_forward_mode_matches_reverse_mode():
+    x, y = jnp.asarray(X[:10] + 0.1), jnp.asarray(Y[:10] + 0.2)
+
+    def f(x):
+        return sample(IMAGE, x, y, mode="bicubic")[0].sum(-1)
+
+    np.testing.assert_allclose(jax.jacfwd(f)(x), jax.jacrev(f)(x), atol=1e-12)
+
+
+def test_coordinate_gradient_needs_no_scatter():
+    x, y = jnp.asarray(X), jnp.asarray(Y)
+
+    def hlo(argnums):
+        fn = jax.grad(lambda im, x, y: _sample(im, x, y)[0].sum(), argnums=argnums)
+        return jax.jit(fn).lower(IMAGE, x, y).compile().as_text()
+
+    assert " scatter(" not in hlo((1, 2))
+    assert " scatter(" in hlo((0,))
+
+
+def test_vmap_over_images_and_points():
+    images = np.stack([IMAGE, 2 * IMAGE])
+    xs, ys = np.stack([X, X + 0.5]), np.stack([Y, Y])
+    values, valid = jax.vmap(lambda im, x, y: sample(im, x, y, mode="bicubic"))(images, xs, ys)
+    for k in range(2):
+        np.testing.assert_allclose(values[k], sample(images[k], xs[k], ys[k], mode="bicubic")[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Dtypes
+# ---------------------------------------------------------------------------------------------
+
+
+def test_dtypes():
+    img32 = IMAGE.astype(np.float32)
+    x32, y32 = X.astype(np.float32), Y.astype(np.float32)
+    v32, _ = sample(img32, x32, y32)
+    assert v32.dtype == jnp.float32
+    np.testing.assert_allclose(v32, _exact_bilinear(IMAGE, X, Y, "zeros"), atol=2e-5)
+
+    bf16 = jnp.asarray(IMAGE, jnp.bfloat16)
+    vb, _ = sample(bf16, x32, y32)
+    assert vb.dtype == jnp.bfloat16
+    expected = sample(np.asarray(bf16.astype(jnp.float32)), x32, y32)[0]
+    np.testing.assert_allclose(vb.astype(np.float32), expected, rtol=1e-2, atol=1e-2)
+
+    u8 = (IMAGE * 255).astype(np.uint8)
+    vu, _ = sample(u8, x32, y32)
+    assert vu.dtype == jnp.float32
+    np.testing.assert_allclose(vu, sample(u8.astype(np.float32), x32, y32)[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors
+# ---------------------------------------------------------------------------------------------
+
+
+def test_bad_arguments():
+    sample = _sample
+    with pytest.raises(ValueError, match="mode"):
+        sample(IMAGE, X, Y, mode="cubic")
+    with pytest.raises(ValueError, match="padding"):
+        sample(IMAGE, X, Y, padding="wrap")
+    with pytest.raises(ValueError, match="image"):
+        sample(IMAGE[0, 0], X, Y)
+    with pytest.raises(ValueError, match="image"):
+        sample(IMAGE[None], X, Y)
+    with pytest.raises(ValueError, match="same shape"):
+        sample(IMAGE, X, Y[:-1])
+    with pytest.raises(ValueError, match="fill_value"):
+        sample(IMAGE, X, Y, padding="fill", fill_value=np.zeros(2))
+    with pytest.raises(TypeError, match="image"):
+        sample(IMAGE.astype(complex), X, Y)
