@@ -40,6 +40,7 @@ PROG = "persp-jax"
 # Output sizes beyond this many pixels are refused as "impossible" (a 3-channel float32 image of
 # this size already takes 800 MB).
 _MAX_PIXELS = 1 << 26
+DEMO_LEVELS = 2
 _CORNER_NAMES = "top-left, top-right, bottom-right, bottom-left"
 
 
@@ -223,6 +224,18 @@ def _refine(template: np.ndarray, image: np.ndarray, corners: np.ndarray, **opti
                           np.asarray(corners, np.float32), **options)
 
 
+def _check_levels(height: int, width: int, levels: int | None, what: str) -> None:
+    """Refuse a template too small for its pyramid before any work is done."""
+    from .pyramid import MIN_LEVEL_SIZE, default_levels
+
+    n = default_levels(height, width) if levels is None else levels
+    if min(height, width) / 2 ** (n - 1) < MIN_LEVEL_SIZE:
+        raise InputError(
+            f"{what} of {width}x{height} pixels is too small for {n} pyramid level(s): the "
+            f"coarsest level must keep a side of at least {MIN_LEVEL_SIZE} px"
+        )
+
+
 def _steps(result) -> list[int]:
     """Solver steps per pyramid level, coarsest first."""
     return np.atleast_1d(np.asarray(result.num_steps)).astype(int).tolist()
@@ -245,12 +258,12 @@ def cmd_align(args) -> int:
 
     template = to_grey(read_image(args.template))
     h, w = template.shape
-    _check_size(w, h, f"template {args.template}")
+    _check_levels(h, w, args.levels, f"template {args.template}")
     check_corners(args.corners)
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: exists and is not a directory")
-    options = {"loss": args.loss, "max_steps": args.max_steps}
+    options = {"loss": args.loss, "max_steps": args.max_steps, "levels": args.levels}
 
     records, failed, unconverged = [], 0, 0
     bar = tqdm(list(zip(args.images, _output_names(args.images), strict=True)), desc="align",
@@ -319,15 +332,18 @@ def cmd_demo(args) -> int:
     truth = np.array([[58.0, 32.0], [322.0, 20.0], [340.0, 168.0], [46.0, 150.0]], np.float32)
     h, w = 96, 192
     template = _rectify(page, truth, h, w)
+    # Two pyramid levels are plenty for a start a few pixels off, and compile faster than the
+    # default three.
+    options = {"loss": "ssd", "max_steps": 64, "levels": DEMO_LEVELS}
     rng = np.random.default_rng(args.seed)
     start = (truth + rng.normal(0.0, args.sigma, truth.shape)).astype(np.float32)
 
     tick = time.perf_counter()
-    result = _refine(template, page, start)
+    result = _refine(template, page, start, **options)
     refined = np.asarray(result.corners)  # waits for the result
     first = time.perf_counter() - tick
     tick = time.perf_counter()
-    np.asarray(_refine(template, page, start).corners)
+    np.asarray(_refine(template, page, start, **options).corners)
     steady = time.perf_counter() - tick
 
     def error(c):
@@ -344,7 +360,8 @@ def cmd_demo(args) -> int:
             ("refined", refined, _AFTER)])),
     ]
     summary = {
-        "photo": "skimage.data.page()", "template_size": [w, h], "sigma_px": args.sigma,
+        "photo": "skimage.data.page()", "template_size": [w, h], "pyramid_levels": DEMO_LEVELS,
+        "sigma_px": args.sigma,
         "true_corners": truth.tolist(), "initial_corners": start.round(4).tolist(),
         "refined_corners": refined.round(4).tolist(),
         "corner_error_before_px": before, "corner_error_after_px": after,
@@ -407,6 +424,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "cross-correlation, which ignores gain and bias (default: ssd)")
     p.add_argument("--max-steps", type=_positive_int, default=64, metavar="N",
                    help="solver steps per pyramid level at most (default: 64)")
+    p.add_argument("--levels", type=_positive_int, default=None, metavar="N",
+                   help="Gaussian pyramid levels, coarse to fine (default: from the template "
+                   "size, 128 px: 3)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(run=cmd_align)

@@ -12,6 +12,7 @@ import os
 import shutil
 import subprocess
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
@@ -25,7 +26,9 @@ TEMPLATE_SHAPE = (96, 192)
 
 
 def _run(capsys, *argv):
-    code = cli.main([str(a) for a in argv])
+    # As the `persp-jax` process runs: JAX's default float32 mode (the session enables x64).
+    with jax.enable_x64(False):
+        code = cli.main([str(a) for a in argv])
     out, err = capsys.readouterr()
     return code, out, err
 
@@ -64,6 +67,7 @@ def files(tmp_path_factory):
     Image.fromarray(rgb).save(paths["rgb"], quality=95)
     Image.fromarray(rgb).convert("RGBA").save(paths["rgba"])
     Image.fromarray(page.astype(np.uint16) * 257).save(paths["grey16"])
+    Image.fromarray(page[:6, :6]).save(inputs / "tiny.png")
     paths["corrupt"].write_bytes(b"\x89PNG\r\n\x1a\nthis is not really a png")
     template = cli._rectify(page.astype(np.float32) / 255, cli.parse_corners(TRUTH),
                             *TEMPLATE_SHAPE)
@@ -243,13 +247,14 @@ def test_help_and_version(capsys):
 # ---------------------------------------------------------------------------------------------
 
 START = "60,30 325,23 337,171 44,147"  # TRUTH moved by 2-3 px
+LEVELS = ("--levels", str(cli.DEMO_LEVELS))  # the demo's options: one compilation for all
 
 
 def test_align_skips_a_bad_image_and_writes_the_others(capsys, workdir, files):
     out = workdir / "results"
     code, stdout, err = _run(capsys, "align", files["template"], files["page"], files["corrupt"],
                              files["page_rgb"], files["page"], "--corners", START, "-o", out,
-                             "--json")
+                             "--json", *LEVELS)
     assert code == 1  # one image failed
     assert "corrupt.png" in err and "Traceback" not in err
     records = json.loads(stdout)
@@ -274,7 +279,7 @@ def test_align_skips_a_bad_image_and_writes_the_others(capsys, workdir, files):
 
 def test_align_text_output(capsys, workdir, files):
     code, stdout, _ = _run(capsys, "align", files["template"], files["page_dim"], "--corners",
-                           START, "-o", workdir / "r", "--no-progress")
+                           START, "-o", workdir / "r", "--no-progress", *LEVELS)
     assert code == 0
     assert stdout.startswith(str(files["page_dim"])) and "steps" in stdout
     corners = cli.parse_corners(stdout.split(": ", 1)[1].split("  (")[0])
@@ -288,6 +293,9 @@ def test_align_text_output(capsys, workdir, files):
     pytest.param(["inputs/template.png", "inputs/page.png", "--corners", "1,1 2,2 3,3 4,4"],
                  id="degenerate"),
     pytest.param(["inputs/template.png", "--corners", START], id="no-image"),
+    pytest.param(["inputs/template.png", "inputs/page.png", "--corners", START, "--levels", "6"],
+                 id="too-many-levels"),
+    pytest.param(["inputs/tiny.png", "inputs/page.png", "--corners", START], id="tiny-template"),
     pytest.param(["inputs/page.png", "inputs/page.png", "--corners", START, "--max-steps", "0"],
                  id="bad-max-steps"),
 ])
