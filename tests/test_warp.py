@@ -1,0 +1,287 @@
+"""Tests of `warp_perspective` and `rectify`: shapes, known cases, validity, gradients, dtypes,
+memory, errors. Comparisons with kornia, OpenCV and an exact reference: test_warp_reference.py."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+import persp_jax as pj
+
+RNG = np.random.default_rng(1)
+IMAGE = RNG.random((12, 14, 2))  # float64, textured
+TEMPLATE = pj.template_corners((12, 14))
+CORNERS = np.asarray(TEMPLATE) + RNG.normal(0, 1.0, (4, 2))
+H_PERSP = np.asarray(pj.quad_to_quad(TEMPLATE, CORNERS))
+
+
+@functools.partial(jax.jit, static_argnames=("out_shape", "mode", "padding", "return_mask"))
+def warp(image, h, out_shape, mode="bilinear", padding="zeros", fill_value=0.0,
+         return_mask=False):
+    return pj.warp_perspective(image, h, out_shape, mode=mode, padding=padding,
+                               fill_value=fill_value, return_mask=return_mask)
+
+
+def _translation(tx, ty):
+    return np.array([[1.0, 0, tx], [0, 1, ty], [0, 0, 1]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Shapes and batching
+# ---------------------------------------------------------------------------------------------
+
+
+def test_shapes_gray_colour_and_batches():
+    assert warp(IMAGE[..., 0], H_PERSP, (5, 7)).shape == (5, 7)
+    assert warp(IMAGE, H_PERSP, (5, 7)).shape == (5, 7, 2)
+    hs = np.stack([H_PERSP, _translation(1, 2), np.eye(3)])
+    out, mask = warp(IMAGE, hs, (5, 7), return_mask=True)
+    assert out.shape == (3, 5, 7, 2) and mask.shape == (3, 5, 7)
+    for k in range(3):
+        np.testing.assert_allclose(out[k], warp(IMAGE, hs[k], (5, 7)), atol=1e-14)
+    images = np.stack([IMAGE, 2 * IMAGE])[:, None]  # (2, 1, H, W, C) against (3, 3, 3)
+    out = warp(images, hs, (5, 7))
+    assert out.shape == (2, 3, 5, 7, 2)
+    np.testing.assert_allclose(out[1, 2], 2 * warp(IMAGE, hs[2], (5, 7)), atol=1e-14)
+
+
+def test_vmap_matches_batch():
+    hs = np.stack([H_PERSP, _translation(0.5, -1)])
+    images = np.stack([IMAGE, IMAGE[::-1]])
+    batched = warp(images, hs, (6, 6), mode="bicubic")
+    mapped = jax.vmap(lambda im, h: pj.warp_perspective(im, h, (6, 6), mode="bicubic"))(images, hs)
+    np.testing.assert_allclose(batched, mapped, atol=1e-14)
+
+
+# ---------------------------------------------------------------------------------------------
+# Known cases
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "nearest", "bicubic"])
+def test_identity(mode):
+    out, mask = warp(IMAGE, np.eye(3), (12, 14), mode=mode, return_mask=True)
+    np.testing.assert_allclose(out, IMAGE, atol=1e-13)
+    assert bool(mask.all())
+
+
+def test_one_pixel_translation():
+    out, mask = warp(IMAGE, _translation(1, 0), (12, 14), return_mask=True)
+    np.testing.assert_allclose(out[:, 1:], IMAGE[:, :-1], atol=1e-13)
+    np.testing.assert_allclose(out[:, 0], 0.0)
+    assert not mask[:, 0].any() and mask[:, 1:].all()
+    out = warp(IMAGE, _translation(0, -1), (12, 14), padding="border")
+    np.testing.assert_allclose(out[:-1], IMAGE[1:], atol=1e-13)
+    np.testing.assert_allclose(out[-1], IMAGE[-1], atol=1e-13)
+
+
+def test_rotation_by_90_degrees_and_back():
+    h, w = IMAGE.shape[:2]
+    # (x, y) -> (h - 1 - y, x): a quarter turn clockwise onto a (w, h) output
+    rot = np.array([[0.0, -1, h - 1], [1, 0, 0], [0, 0, 1]])
+    turned = warp(IMAGE, rot, (w, h))
+    np.testing.assert_allclose(turned, np.rot90(IMAGE, k=-1), atol=1e-13)
+    back = warp(turned, np.linalg.inv(rot), (h, w), mode="bicubic")
+    np.testing.assert_allclose(back, IMAGE, atol=1e-12)
+
+
+def test_rectify_crop_of_axis_aligned_quad():
+    quad = np.array([[3.0, 2], [9, 2], [9, 7], [3, 7]])
+    out, mask = pj.rectify(IMAGE, quad, (6, 7), return_mask=True)
+    np.testing.assert_allclose(out, IMAGE[2:8, 3:10], atol=1e-12)
+    assert bool(mask.all())
+
+
+def test_rectify_maps_quad_corners_to_template_corners():
+    quad = np.array([[2.3, 1.7], [11.2, 2.9], [10.1, 10.4], [1.6, 9.2]])
+    out = pj.rectify(IMAGE, quad, (5, 6), mode="nearest", padding="border")
+    for (x, y), (u, v) in zip(np.asarray(pj.template_corners((5, 6))), quad, strict=True):
+        np.testing.assert_allclose(out[int(y), int(x)], IMAGE[int(round(v)), int(round(u))])
+    # and it is warp_perspective with the quad_to_quad matrix
+    h = pj.quad_to_quad(quad, pj.template_corners((5, 6)))
+    np.testing.assert_allclose(pj.rectify(IMAGE, quad, (5, 6)), warp(IMAGE, h, (5, 6)), atol=1e-14)
+
+
+def test_fill_padding_scalar_and_per_channel():
+    out = warp(IMAGE, _translation(3, 0), (12, 14), padding="fill", fill_value=np.array([0.5, -2]))
+    np.testing.assert_allclose(out[:, :3], np.broadcast_to([0.5, -2], (12, 3, 2)))
+    out = warp(IMAGE, _translation(-0.5, 0), (12, 14), padding="fill", fill_value=4.0)
+    np.testing.assert_allclose(out[:, -1], 0.5 * IMAGE[:, -1] + 0.5 * 4.0, atol=1e-13)
+
+
+# ---------------------------------------------------------------------------------------------
+# Validity: beyond the horizon, degenerate matrices, sign of H
+# ---------------------------------------------------------------------------------------------
+
+# w = 1 - 0.1 u: the source column u = 10 (inside the 14-px-wide image) goes to infinity; source
+# points with u > 10 are behind the camera. They map to x = u / (1 - 0.1 u) < -10, shifted by 70
+# into the output: output columns x < 60 see them. A plain divide would sample them there
+# (wrapped around); here they are invalid.
+H_HORIZON = _translation(70, 0) @ np.array([[1.0, 0, 0], [0, 1, 0], [-0.1, 0, 1]])
+
+
+@pytest.mark.parametrize("padding", ["zeros", "border", "reflection", "fill"])
+def test_behind_camera_is_invalid_not_wrapped(padding):
+    out, mask = warp(IMAGE, H_HORIZON, (12, 100), padding=padding, fill_value=7.0,
+                     return_mask=True)
+    x = np.arange(100) - 70.0
+    with np.errstate(divide="ignore"):
+        u = x / (1 + 0.1 * x)  # the wrapped-around pre-image, in the image for x < -10 - 10/1.3
+    behind = x <= -10
+    assert ((u >= 0) & (u <= 13) & behind).sum() > 10
+    np.testing.assert_array_equal(mask, np.broadcast_to((u >= 0) & (u <= 13) & ~behind, mask.shape))
+    assert np.isfinite(out).all()
+    nothing = 7.0 if padding == "fill" else 0.0
+    np.testing.assert_allclose(out[:, behind], nothing)
+    front = ~behind & (u >= 0)
+    np.testing.assert_allclose(out[:, front], warp(IMAGE, H_HORIZON, (12, 100))[:, front])
+
+
+def test_sign_of_h_does_not_matter():
+    np.testing.assert_allclose(warp(IMAGE, -H_PERSP, (12, 14)), warp(IMAGE, H_PERSP, (12, 14)))
+    np.testing.assert_allclose(warp(IMAGE, 3e-4 * H_PERSP, (12, 14)),
+                               warp(IMAGE, H_PERSP, (12, 14)), atol=1e-13)
+
+
+def test_degenerate_homography_is_all_invalid_and_finite():
+    bad_quad = np.array([[0.0, 0], [5, 0], [10, 0], [3, 4]])  # three collinear corners
+    h = pj.quad_to_quad(TEMPLATE, bad_quad)
+    np.testing.assert_array_equal(h, 0.0)
+    out, mask = warp(IMAGE, h, (6, 6), padding="border", return_mask=True)
+    assert not mask.any()
+    np.testing.assert_array_equal(out, 0.0)
+    grad = jax.jit(jax.grad(lambda c: warp(IMAGE, pj.quad_to_quad(TEMPLATE, c), (6, 6)).sum()))(
+        bad_quad)
+    np.testing.assert_array_equal(grad, 0.0)
+
+
+def test_gradient_finite_where_w_reaches_zero():
+    # w = 1 - 0.2 x in the output frame (adj(H) row 3): exactly 0 at the output pixel x = 5
+    h = np.linalg.inv(np.array([[1.0, 0, 0], [0, 1, 0], [-0.2, 0, 1]]))
+
+    @jax.jit
+    def loss(h):
+        return sum((pj.warp_perspective(IMAGE, h, (12, 20), mode=m, padding=p) ** 2).sum()
+                   for m, p in (("bilinear", "zeros"), ("bilinear", "border"),
+                                ("bilinear", "reflection"), ("bicubic", "zeros")))
+
+    value, grad = jax.value_and_grad(loss)(h)
+    assert np.isfinite(value) and np.isfinite(grad).all()
+
+
+# ---------------------------------------------------------------------------------------------
+# Gradients
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "bicubic"])
+def test_check_grads_image_and_corners(mode):
+    def f(image, corners):
+        return pj.warp_perspective(image, pj.quad_to_quad(TEMPLATE, corners), (9, 10), mode=mode)
+
+    # reverse mode only: forward mode is checked against reverse mode in test_sampling.py
+    check_grads(jax.jit(f), (IMAGE, CORNERS), order=1, modes=["rev"], eps=1e-6)
+
+
+def test_check_grads_h_with_padding():
+    def f(h):
+        return jnp.stack([pj.warp_perspective(IMAGE, h, (9, 10), padding=p, fill_value=0.5)
+                          for p in ("border", "reflection", "fill")])
+
+    check_grads(jax.jit(f), (H_PERSP,), order=1, modes=["rev"], eps=1e-6)
+
+
+def test_identity_warp_has_nonzero_corner_gradient():
+    image = jnp.asarray(IMAGE, jnp.float32)
+    target = jnp.roll(image, 1, axis=1)
+
+    @jax.jit
+    def grad(corners):
+        def loss(corners):
+            h = pj.quad_to_quad(TEMPLATE, corners)
+            return jnp.sum((pj.warp_perspective(image, h, (12, 14)) - target) ** 2)
+        return jax.grad(loss)(corners)
+
+    g = grad(jnp.asarray(TEMPLATE, jnp.float32))
+    assert np.isfinite(g).all() and np.abs(g).min() > 1e-3
+
+
+def test_grad_wrt_h_needs_no_scatter():
+    def hlo(argnums):
+        fn = jax.grad(lambda im, h: pj.warp_perspective(im, h, (8, 8)).sum(), argnums=argnums)
+        return jax.jit(fn).lower(IMAGE, H_PERSP).compile().as_text()
+
+    assert " scatter(" not in hlo(1)
+    assert " scatter(" in hlo(0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Dtypes
+# ---------------------------------------------------------------------------------------------
+
+
+def test_dtypes():
+    h32 = H_PERSP.astype(np.float32)
+    ref = warp(IMAGE, H_PERSP, (12, 14))
+    out32 = warp(IMAGE.astype(np.float32), h32, (12, 14))
+    assert out32.dtype == jnp.float32
+    np.testing.assert_allclose(out32, ref, atol=1e-5)
+    out16 = warp(jnp.asarray(IMAGE, jnp.bfloat16), h32, (12, 14))
+    assert out16.dtype == jnp.bfloat16
+    np.testing.assert_allclose(out16.astype(np.float32), ref, atol=2e-2)
+    u8 = (IMAGE * 255).astype(np.uint8)
+    out8 = warp(u8, h32, (12, 14))
+    assert out8.dtype == jnp.float32
+    np.testing.assert_allclose(out8, warp(u8.astype(np.float32), h32, (12, 14)), atol=1e-4)
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory: a 4096 × 4096 × 3 float32 warp, forward and backward
+# ---------------------------------------------------------------------------------------------
+
+
+def test_large_warp_forward_and_backward():
+    size = 4096
+    image = jax.random.uniform(jax.random.key(0), (size, size, 3), jnp.float32)
+    template = pj.template_corners((size, size), jnp.float32)
+    corners = template + jnp.array([[3.0, -2], [1, 4], [-2, 1], [2, 2]], jnp.float32)
+
+    @jax.jit
+    def loss_and_grad(corners):
+        def loss(corners):
+            out = pj.warp_perspective(image, pj.quad_to_quad(template, corners), (size, size))
+            return jnp.mean(out)
+        return jax.value_and_grad(loss)(corners)
+
+    loss, grad = loss_and_grad(corners)
+    assert np.isfinite(float(loss)) and np.isfinite(grad).all() and np.abs(grad).max() > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Errors
+# ---------------------------------------------------------------------------------------------
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="image"):
+        pj.warp_perspective(np.zeros(5), H_PERSP, (4, 4))
+    with pytest.raises(ValueError, match="H"):
+        pj.warp_perspective(IMAGE, np.eye(2), (4, 4))
+    with pytest.raises(ValueError, match="broadcast"):
+        pj.warp_perspective(np.zeros((2, 5, 5, 1)), np.zeros((3, 3, 3)), (4, 4))
+    for shape in [(4,), (4, 0), (4.0, 4), (-1, 3), "ab", 4, (True, 3)]:
+        with pytest.raises(ValueError, match="out_shape"):
+            pj.warp_perspective(IMAGE, H_PERSP, shape)
+    with pytest.raises(ValueError, match="mode"):
+        pj.warp_perspective(IMAGE, H_PERSP, (4, 4), mode="lanczos")
+    with pytest.raises(ValueError, match="padding"):
+        pj.warp_perspective(IMAGE, H_PERSP, (4, 4), padding="wrap")
+    with pytest.raises(TypeError, match="image"):
+        pj.warp_perspective(IMAGE.astype(complex), H_PERSP, (4, 4))
+    with pytest.raises(ValueError, match="quad"):
+        pj.rectify(IMAGE, np.zeros((3, 2)), (4, 4))
+    with pytest.raises(TypeError, match="unexpected"):
+        pj.rectify(IMAGE, CORNERS, (4, 4), interpolation="bilinear")
