@@ -21,56 +21,18 @@ the solutions the solver returns.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jax import Array
-from jax.custom_derivatives import SymbolicZero
 from jaxtyping import Float
 
 from .losses import photometric_residuals
-from .pyramid import to_level
+from .pyramid import from_level, to_level
 from .sampling import sample
 from .synthesis import transform_points
 
 # Width, in level pixels, of the ramp over which a sample's weight falls from 1 to 0 as it
 # approaches the border of the image (the line through the outermost pixel centres).
 _BORDER_RAMP = 1.0
-
-
-def gradient_stack(image: Float[Array, "H W C"]) -> Float[Array, "H W 3*C"]:
-    """`[I, ∂I/∂x, ∂I/∂y]` along the channel axis: central differences, one-sided at the edges."""
-    dy = jnp.gradient(image, axis=0) if image.shape[0] > 1 else jnp.zeros_like(image)
-    dx = jnp.gradient(image, axis=1) if image.shape[1] > 1 else jnp.zeros_like(image)
-    return jnp.concatenate([image, dx, dy], axis=-1)
-
-
-@jax.custom_jvp
-def _sample_with_gradient(stack: Array, x: Array, y: Array) -> Array:
-    """Bilinear samples of the first third of `stack`'s channels at `(x, y)`, shape `(N, C)`,
-    whose derivative w.r.t. `x, y` is the sampled gradient channels (see the module doc)."""
-    channels = stack.shape[-1] // 3
-    values, _ = sample(stack, x, y, padding="border")
-    return values[:, :channels]
-
-
-def _sample_with_gradient_jvp(primals, tangents):
-    stack, x, y = primals
-    t_stack, t_x, t_y = tangents
-    channels = stack.shape[-1] // 3
-    both, _ = sample(stack, x, y, padding="border")
-    value, gx, gy = both[:, :channels], both[:, channels:2 * channels], both[:, 2 * channels:]
-    t_out = jnp.zeros_like(value)
-    if not isinstance(t_x, SymbolicZero):
-        t_out = t_out + gx * t_x[:, None]
-    if not isinstance(t_y, SymbolicZero):
-        t_out = t_out + gy * t_y[:, None]
-    if not isinstance(t_stack, SymbolicZero):
-        # linear in the image: the same interpolation of the image's tangent
-        t_out = t_out + sample(t_stack, x, y, padding="border")[0][:, :channels]
-    return value, t_out
-
-
-_sample_with_gradient.defjvp(_sample_with_gradient_jvp, symbolic_zeros=True)
 
 
 def _ramp(distance: Array) -> Array:
@@ -120,17 +82,18 @@ class LevelData(eqx.Module):
 
     - `template`: template values at this level, `(N, C)`; `mask`: their mask, `(N,)`.
     - `grid`: where those pixels are, in level-0 template pixels, `(N, 2)`.
-    - `stack`: `gradient_stack` of this level's image, `(H_l, W_l, 3C)`.
+    - `image`: this level's image, `(H_l, W_l, C)`.
     """
 
     template: Array
     mask: Array
     grid: Array
-    stack: Array
+    image: Array
 
 
 class LevelResidual(eqx.Module):
-    """`fn(corners, data) -> residuals` for `optimistix.least_squares`, with the static options.
+    """`fn(y, data) -> residuals` for `optimistix.least_squares`, with the static options; `y`
+    are the corners in level-`level` pixels.
 
     `warped` also gives the per-pixel validity (for the coverage of the template in the image).
     """
@@ -142,17 +105,23 @@ class LevelResidual(eqx.Module):
     robust: str | None = eqx.field(static=True)
     robust_scale: float = eqx.field(static=True)
 
-    def warped(self, corners: Array, data: LevelData) -> tuple[Array, Array]:
-        """The image values where the template pixels land `(N, C)`, and their validity `(N,)`."""
+    def warped(self, y: Array, data: LevelData) -> tuple[Array, Array]:
+        """The image values where the template pixels land `(N, C)`, and their validity `(N,)`.
+
+        `y` are the corners in this level's pixels (`pyramid.to_level` of the level-0 corners):
+        so the Jacobian's scale, and the solver's tolerances on `y`, are those of the level.
+        """
+        corners = from_level(y, self.level)
         homography = corners_homography(corners, self.height, self.width)
         points, finite = transform_points(homography, data.grid, return_valid=True)
         points = to_level(points, self.level)
         x, y = points[:, 0], points[:, 1]
-        height, width = data.stack.shape[:2]
+        height, width = data.image.shape[:2]
         inside = (_ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y))
-        return _sample_with_gradient(data.stack, x, y), jnp.where(finite, inside, 0.0)
+        values, _ = sample(data.image, x, y, padding="border")
+        return values, jnp.where(finite, inside, 0.0)
 
-    def __call__(self, corners: Array, data: LevelData) -> Array:
-        values, valid = self.warped(corners, data)
+    def __call__(self, y: Array, data: LevelData) -> Array:
+        values, valid = self.warped(y, data)
         return photometric_residuals(data.template, values, data.mask, valid, loss=self.loss,
                                      robust=self.robust, robust_scale=self.robust_scale)

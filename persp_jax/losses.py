@@ -28,6 +28,7 @@ the `max(·, 1)` keeps a template wholly outside finite (residuals 0).
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 from jaxtyping import Float
@@ -66,14 +67,19 @@ def robust_residual(e: Array, kind: str | None, scale: Array | float) -> Array:
     return e * jnp.sqrt(factor)
 
 
-def _weighted_stats(values: Array, w2: Array, total: Array) -> tuple[Array, Array]:
-    """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`."""
-    mean = jnp.sum(w2[:, None] * values, axis=0) / total
-    centred = values - mean
-    var = jnp.sum(w2[:, None] * jnp.square(centred), axis=0) / total
-    mean_square = jnp.sum(w2[:, None] * jnp.square(values), axis=0) / total
-    floor = jnp.square(_STD_REL_FLOOR) * mean_square + jnp.square(_STD_ABS_FLOOR)
-    return mean, jnp.sqrt(var + floor)
+def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tuple[Array, Array]:
+    """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`.
+
+    From the moments of `values - shift` (a constant near the mean, against cancellation), which
+    are independent sums that XLA fuses into one pass over the pixels.
+    """
+    centred = values - shift
+    mean = jnp.sum(w2[:, None] * centred, axis=0) / total
+    mean_square = jnp.sum(w2[:, None] * jnp.square(centred), axis=0) / total
+    var = jnp.maximum(mean_square - jnp.square(mean), 0.0)
+    floor = (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift))
+             + jnp.square(_STD_ABS_FLOOR))
+    return mean + shift, jnp.sqrt(var + floor)
 
 
 def photometric_residuals(
@@ -106,12 +112,14 @@ def photometric_residuals(
     w2 = mask2 * jnp.square(valid)
     inside = jnp.maximum(jnp.sum(w2), 1.0)
     channels = template.shape[-1]
+    # the template's plain mean: a constant shift near both images' means
+    shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
     if loss == "ssd":
-        _, t_std = _weighted_stats(template, mask2, own)
+        _, t_std = _weighted_stats(template, mask2, own, shift)
         error = (warped - template) / t_std
     else:
-        t_mean, t_std = _weighted_stats(template, w2, inside)
-        v_mean, v_std = _weighted_stats(warped, w2, inside)
+        t_mean, t_std = _weighted_stats(template, w2, inside, shift)
+        v_mean, v_std = _weighted_stats(warped, w2, inside, shift)
         error = (warped - v_mean) / v_std - (template - t_mean) / t_std
     error = robust_residual(error, robust, robust_scale)
     scale = mask * valid * jnp.sqrt(own / (inside * channels))

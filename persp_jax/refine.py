@@ -27,9 +27,16 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._checks import as_points, check_choice, compute_dtype
-from ._residuals import LevelData, LevelResidual, corners_homography, gradient_stack
+from ._residuals import LevelData, LevelResidual, corners_homography
 from .losses import LOSSES, ROBUST
-from .pyramid import MIN_LEVEL_SIZE, default_levels, gaussian_pyramid, pyr_down
+from .pyramid import (
+    MIN_LEVEL_SIZE,
+    default_levels,
+    from_level,
+    gaussian_pyramid,
+    pyr_down,
+    to_level,
+)
 
 __all__ = ["RefineResult", "default_solver", "refine_corners"]
 
@@ -38,10 +45,13 @@ __all__ = ["RefineResult", "default_solver", "refine_corners"]
 # cannot resolve much below ~1e-6 of a few-hundred-pixel coordinate, so asking for less would
 # never terminate.
 _DEFAULT_TOLERANCES = {
-    jnp.dtype(jnp.float32): (1e-5, 1e-6),
-    jnp.dtype(jnp.float64): (1e-8, 1e-10),
+    jnp.dtype(jnp.float32): (1e-5, 1e-3),
+    jnp.dtype(jnp.float64): (1e-8, 1e-6),
 }
 _DEFAULT_MAX_STEPS = 64
+# With the default solver, the levels above the finest use tolerances this much looser: they only
+# need to bring the corners well inside the next level's basin.
+_COARSE_TOLERANCE_FACTOR = 10.0
 
 
 class RefineResult(eqx.Module):
@@ -105,6 +115,14 @@ def _level_grid(height: int, width: int, level: int, dtype) -> Array:
     return jnp.asarray(np.stack([xs.ravel(), ys.ravel()], axis=-1), dtype)
 
 
+def _border_weight(shape: tuple[int, int]) -> np.ndarray:
+    """`(h, w)` weights 0 on the outermost ring of pixels, 1/2 on the next, 1 inside."""
+    def ramp(n):
+        d = np.minimum(np.arange(n), np.arange(n)[::-1])
+        return np.clip(d / 2.0, 0.0, 1.0)
+    return ramp(shape[0])[:, None] * ramp(shape[1])[None, :]
+
+
 def _coverage(residual: LevelResidual, corners: Array, data: LevelData) -> Array:
     _, valid = residual.warped(corners, data)
     mask2 = jnp.square(data.mask)
@@ -116,7 +134,8 @@ def _loss(residual: LevelResidual, corners: Array, data: LevelData) -> Array:
     return jnp.sum(jnp.square(residual(corners, data))) / own
 
 
-def _refine(template, image, corners, mask, solver, options: _Options) -> RefineResult:
+def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
+            ) -> RefineResult:
     dtype = corners.dtype
     height, width, channels = template.shape
     templates = gaussian_pyramid(template, options.levels)
@@ -124,6 +143,10 @@ def _refine(template, image, corners, mask, solver, options: _Options) -> Refine
     masks = [mask]
     for _ in range(options.levels - 1):
         masks.append(pyr_down(masks[-1]))
+    # A coarse template level is blurred with its border reflected, the image level with the
+    # image's real neighbours: the two differ in the outer pixels of the template, which would
+    # bias the coarse optimum. Those pixels get less weight (0, then 1/2, then 1).
+    masks = [m if level == 0 else m * _border_weight(m.shape) for level, m in enumerate(masks)]
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
     def level_problem(level):
@@ -134,7 +157,7 @@ def _refine(template, image, corners, mask, solver, options: _Options) -> Refine
             template=t.reshape(-1, channels),
             mask=masks[level].reshape(-1),
             grid=_level_grid(t.shape[0], t.shape[1], level, dtype),
-            stack=gradient_stack(images[level]),
+            image=images[level],
         )
         return residual, data
 
@@ -142,11 +165,12 @@ def _refine(template, image, corners, mask, solver, options: _Options) -> Refine
     num_steps, level_success = [], []
     for level in reversed(range(options.levels)):
         residual, data = level_problem(level)
-        sol = optx.least_squares(residual, solver, y, args=data, max_steps=options.max_steps,
-                                 throw=False, adjoint=adjoint)
+        level_solver = solver if level == 0 or coarse_solver is None else coarse_solver
+        sol = optx.least_squares(residual, level_solver, to_level(y, level), args=data,
+                                 max_steps=options.max_steps, throw=False, adjoint=adjoint)
         finite = jnp.all(jnp.isfinite(sol.value))
         # double where: a non-finite iterate never reaches the next level (nor its gradient)
-        y = jnp.where(finite, jnp.where(finite, sol.value, 0.0), y)
+        y = jnp.where(finite, from_level(jnp.where(finite, sol.value, 0.0), level), y)
         num_steps.append(sol.stats["num_steps"])
         level_success.append((sol.result == optx.RESULTS.successful) & finite)
 
@@ -277,10 +301,15 @@ def refine_corners(
             raise ValueError(f"`mask` must have the template's shape {(height, width)}, got "
                              f"{m.shape}")
         m = m.astype(dtype)
+    coarse_solver = None
     if solver is None:
         solver = default_solver(dtype, rtol, atol)
+        # coarse levels only need to bring the corners into the next level's basin
+        coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
+                                       solver.atol * _COARSE_TOLERANCE_FACTOR)
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
     options = _Options(levels, loss, robust, float(robust_scale), max_steps, float(min_coverage))
-    return _refine_jit(t.astype(dtype), img.astype(dtype), c.astype(dtype), m, solver, options)
+    return _refine_jit(t.astype(dtype), img.astype(dtype), c.astype(dtype), m, solver,
+                       coarse_solver, options)
