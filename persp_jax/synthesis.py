@@ -418,10 +418,10 @@ def quad_to_quad(
     (`is_degenerate`).
     """
     check_choice(method, "method", ("closed_form", "linear_solve"))
-    s, s_dtype = _prepare_quad(src, "src")
-    d, d_dtype = _prepare_quad(dst, "dst")
+    s, d = as_points(src, "src", 4), as_points(dst, "dst", 4)
     batch = broadcast_batch("src", s.shape[:-2], "dst", d.shape[:-2])
-    dtype, out_dtype = compute_dtype(s_dtype, d_dtype)
+    # promoted jointly, as jnp would: int32 with float32 is float32
+    dtype, out_dtype = compute_dtype(s.dtype, d.dtype)
     s = jnp.broadcast_to(s.astype(dtype), batch + (4, 2))
     d = jnp.broadcast_to(d.astype(dtype), batch + (4, 2))
     eps = float(jnp.finfo(dtype).eps)
