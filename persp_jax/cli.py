@@ -373,7 +373,7 @@ def cmd_demo(args) -> int:
     written.append(write_text(outdir / "demo.json", json.dumps(summary, indent=2) + "\n"))
     print(f"persp-jax demo: refine a {w}x{h} template cut from skimage.data.page(), "
           f"start perturbed by sigma = {args.sigma:g} px")
-    print(f"  mean corner error   {before:8.3f} px -> {after:.4f} px")
+    print(f"  mean corner error   {before:8.3f} px -> {after:.2g} px")
     print(f"  photometric loss    {summary['loss_before']:8.4g}    -> {summary['loss_after']:.4g}"
           f"  ({sum(summary['num_steps'])} steps, converged: {summary['success']})")
     print(f"  time                {first:8.2f} s first call (includes JIT compile), "
