@@ -4,18 +4,19 @@ The residual of template pixel `(u, v)` (level-0 template pixels) is the loss of
 between its template value and the image sampled at `H(corners) · (u, v)`, divided by `2**l` to
 get level-`l` image pixels (`pyramid.to_level`).
 
-Jacobian. A Gauss–Newton solver needs `∂r/∂corners`, `N × 8`. By the chain rule it is the image
-gradient at the warped positions times `∂(warped position)/∂corners`; the second factor is cheap
-elementwise arithmetic on the 3×3 homography. `_sample_with_gradient` supplies the first factor
-through a `jax.custom_jvp`: the tangent of the sampled value w.r.t. the coordinates is a smooth
-image gradient (central differences of the level image, `jnp.gradient`), sampled bilinearly by the
-same single gather as the value (one `sample` call on the channels `[I, ∂I/∂x, ∂I/∂y]`). So the
-`jax.linearize` that optimistix does per step costs one gather, and each of the 8 Jacobian columns
-a few multiply-adds per pixel. (This is the Lucas–Kanade / ECC Jacobian; the exact derivative of
-the bilinear interpolant is piecewise constant and one-sided at integer positions, exactly where an
-integer-translation optimum lies.) The solver's stationarity condition `Jᵀ r = 0` and the implicit
-adjoint's derivative of it both use this same Jacobian, so implicit gradients are consistent with
-the solutions the solver returns.
+Coordinates: the solver's unknowns `y` are the corners in level-`l` pixels (`to_level` of the
+level-0 corners), so at every level the Jacobian has the scale of that level's pixels, and the
+damping and tolerances of the solver mean the same thing at every level.
+
+Jacobian. A Gauss–Newton solver needs `∂r/∂y`, `N × 8`: by the chain rule the image gradient at
+the warped positions times `∂(warped position)/∂y`. `sampling.sample`'s custom JVP gives the first
+factor from the very taps the value was computed from (one gather serves value and derivative: the
+exact derivative of the bilinear interpolant), and the second is elementwise arithmetic on the 3×3
+homography, so each of the 8 columns that optimistix materialises from its `jax.linearize` costs a
+few multiply-adds per pixel. Being the exact derivative of the residual, it keeps the
+Levenberg–Marquardt model, its step acceptance and the implicit adjoint consistent with the loss
+(a smoothed image gradient, as in Lucas–Kanade, converged to a point that is not the loss minimum
+where residuals stay non-zero, and the solver then stalled rejecting steps).
 """
 
 from __future__ import annotations
