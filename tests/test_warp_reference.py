@@ -112,7 +112,7 @@ def test_corner_gradient_matches_kornia_autograd():
 
     c = torch.tensor(corners[None], requires_grad=True)
     h = kornia.geometry.transform.get_perspective_transform(c, torch.from_numpy(
-        np.asarray(target))[None])
+        np.array(target))[None])
     img = torch.from_numpy(np.ascontiguousarray(ASTRONAUT.transpose(2, 0, 1)))[None]
     out = kornia.geometry.transform.warp_perspective(img, h, template_shape, align_corners=True)
     torch_loss = torch.mean((out - torch.from_numpy(template.transpose(2, 0, 1))[None]) ** 2)
