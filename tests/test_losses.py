@@ -45,7 +45,8 @@ def test_robust_residual(kind):
     psi = robust_residual(e, kind, 0.1)
     np.testing.assert_allclose(psi[2:5], e[2:5], rtol=1e-4)  # quadratic near 0
     assert np.all(np.sign(psi) == np.sign(e))
-    assert np.all(np.abs(np.asarray(psi)[[0, 6]]) < 0.05 * 50.0)  # linear, not quadratic, penalty far out
+    # far out the penalty psi² = 2ρ grows linearly: psi ≈ sqrt(2 ε |e|)
+    np.testing.assert_allclose(np.abs(np.asarray(psi)[[0, 6]]), np.sqrt(2 * 0.1 * 50), rtol=1e-2)
     grad = jax.vmap(jax.grad(lambda x: robust_residual(x, kind, 0.1)))(e)
     assert np.all(np.isfinite(grad))
 
