@@ -8,6 +8,12 @@ source to destination; images are `(..., H, W)` or `(..., H, W, C)` with integer
 
 from .dlt import check_correspondences as check_correspondences
 from .dlt import homography_from_points as homography_from_points
+from .losses import photometric_residuals as photometric_residuals
+from .pyramid import default_levels as default_levels
+from .pyramid import gaussian_pyramid as gaussian_pyramid
+from .pyramid import pyr_down as pyr_down
+from .refine import RefineResult as RefineResult
+from .refine import refine_corners as refine_corners
 from .sampling import sample as sample
 from .synthesis import adjugate as adjugate
 from .synthesis import check_quad as check_quad
@@ -27,18 +33,24 @@ from .warp import warp_perspective as warp_perspective
 __version__ = "0.1.0"
 
 __all__ = [
+    "RefineResult",
     "adjugate",
     "check_correspondences",
     "check_quad",
+    "default_levels",
+    "gaussian_pyramid",
     "get_perspective_transform",
     "homography_from_points",
     "is_convex",
     "is_degenerate",
     "paper_coefficients",
     "paper_matrix",
+    "photometric_residuals",
+    "pyr_down",
     "quad_to_quad",
     "quad_to_square",
     "rectify",
+    "refine_corners",
     "sample",
     "square_to_quad",
     "template_corners",
