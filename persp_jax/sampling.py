@@ -15,6 +15,12 @@ Derivatives come from a `jax.custom_jvp` rule rather than from autodiff through 
 
 The taps are `floor(x) + k`: at integer positions the derivative is the one-sided difference
 towards `+x`, never zero as it would be with `ceil(x)` for the upper tap.
+
+Implementation: the image is padded once (zeros, edge or reflection, 1-4 pixels by mode) and the
+coordinates clipped (or reflected) into the band the padding covers, so every tap is in bounds and
+one `lax.gather` per point reads its whole 2×2 (bilinear) or 4×4 (bicubic) window, with no
+per-tap masks. `"fill"` is the `"zeros"` result plus the fill value times the analytic weight
+that fell outside. Cost: about one pass over the output per channel plus one copy of the image.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ Padding = Literal["zeros", "border", "reflection", "fill"]
 # The bicubic kernel's parameter: OpenCV's INTER_CUBIC and torch's grid_sample use a = -0.75.
 _CUBIC_A = -0.75
 
+
 def sampling_dtypes(image_dtype, *coordinate_dtypes) -> tuple[np.dtype, np.dtype]:
     """The (compute, return) dtypes of sampling an image of `image_dtype`.
 
@@ -49,8 +56,8 @@ def sampling_dtypes(image_dtype, *coordinate_dtypes) -> tuple[np.dtype, np.dtype
     widen the computation: a float32 image at float64 coordinates is sampled in float64);
     float16/bfloat16 images are sampled in float32 and returned in their dtype; integer and bool
     images (uint8) are sampled in float32 and returned as float32, in the image's own units
-    (0..255 for uint8), not rounded or clipped back to integers. Integer
-    coordinates do not widen the computation.
+    (0..255 for uint8), not rounded or clipped back to integers. Integer coordinates do not
+    widen the computation.
     """
     image_dtype = jnp.dtype(image_dtype)
     if not jnp.issubdtype(image_dtype, jnp.floating):
@@ -255,7 +262,7 @@ def sample(
     **Edge behaviour.** Non-finite coordinates (NaN, ±Inf) give invalid samples whose value is
     the padding's "nothing here" value (0, or `fill_value` for `"fill"`), with zero gradient.
     Huge finite coordinates are fine (clipped to a band where the value no longer changes; for
-    `"reflection"` reduced modulo the period `2(W-1)`).
+    `"reflection"` reflected into `[0, W-1]`, which gives the same value).
 
     **Derivatives** (`jax.grad`, `jax.vjp`, `jax.jvp`, `jax.jacfwd`; `jax.jit`/`jax.vmap` work):
     w.r.t. `image`, exact (the sample is linear in the image); w.r.t. `x`, `y`, the derivative of
