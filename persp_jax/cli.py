@@ -236,6 +236,13 @@ def _check_levels(height: int, width: int, levels: int | None, what: str) -> Non
         )
 
 
+def _make_dir(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{path}: cannot create directory ({e.strerror or e})") from None
+
+
 def _steps(result) -> list[int]:
     """Solver steps per pyramid level, coarsest first."""
     return np.atleast_1d(np.asarray(result.num_steps)).astype(int).tolist()
@@ -285,7 +292,7 @@ def cmd_align(args) -> int:
         refined = np.asarray(result.corners, np.float64)
         success = bool(result.success)
         unconverged += not success
-        outdir.mkdir(parents=True, exist_ok=True)  # only once there is something to write
+        _make_dir(outdir)  # only once there is something to write
         rectified = write_image(outdir / f"{name}_rectified.png",
                                 _rectify(image, refined, h, w))
         overlay = write_image(outdir / f"{name}_overlay.png", draw_overlay(
@@ -350,7 +357,7 @@ def cmd_demo(args) -> int:
         return float(np.mean(np.linalg.norm(np.asarray(c, np.float64) - truth, axis=-1)))
 
     before, after = error(start), error(refined)
-    outdir.mkdir(parents=True, exist_ok=True)
+    _make_dir(outdir)
     written = [
         write_image(outdir / "photo.png", page),
         write_image(outdir / "template.png", template),
