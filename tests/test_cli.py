@@ -11,6 +11,8 @@ import json
 import os
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -330,7 +332,10 @@ def test_demo_bad_output_dir(capsys, tmp_path):
 
 
 def test_installed_entry_point(workdir, files):
-    exe = shutil.which("persp-jax") or pytest.fail("`persp-jax` is not on PATH: pip install -e .")
+    # the script pip installed next to this interpreter (a venv need not be on PATH)
+    beside = Path(sys.executable).with_name("persp-jax")
+    exe = str(beside) if beside.exists() else shutil.which("persp-jax")
+    assert exe, "the `persp-jax` entry point is not installed: pip install -e ."
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     ok = subprocess.run([exe, "rectify", str(files["rgb"]), "--corners", CORNERS, "-o",
                          str(workdir / "r.png")], capture_output=True, text=True, env=env,
