@@ -29,7 +29,6 @@ from jax.sharding import AxisType, NamedSharding  # noqa: E402
 from jax.sharding import PartitionSpec as P  # noqa: E402
 
 import persp_jax as pj  # noqa: E402
-from persp_jax.refine import refine_corners  # noqa: E402
 
 DEVICES = 8
 COLLECTIVES = ("all-gather", "all-to-all", "all-reduce", "collective-permute", "reduce-scatter")
@@ -63,7 +62,7 @@ def _inputs():
 
 
 def _refine(template, image, corners):
-    return refine_corners(template, image, corners, levels=1, max_steps=20)
+    return pj.refine_corners(template, image, corners, levels=1, max_steps=20)
 
 
 def _cases(x):
