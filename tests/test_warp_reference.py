@@ -99,7 +99,7 @@ def test_corner_gradient_matches_kornia_autograd():
     get_perspective_transform + warp_perspective."""
     template_shape = (40, 48)
     true_quad = np.array([[30.0, 22], [92, 28], [96, 90], [26, 84]])
-    template = np.asarray(pj.rectify(ASTRONAUT, true_quad, template_shape))
+    template = np.array(pj.rectify(ASTRONAUT, true_quad, template_shape))
     corners = true_quad + np.array([[1.3, -0.7], [-0.4, 1.1], [0.8, 0.6], [-1.2, -0.3]])
     target = pj.template_corners(template_shape)
 
@@ -108,7 +108,7 @@ def test_corner_gradient_matches_kornia_autograd():
         out = pj.warp_perspective(ASTRONAUT, h, template_shape)
         return jnp.mean((out - template) ** 2)
 
-    ours = jax.jit(jax.grad(loss))(corners)
+    our_loss, ours = jax.jit(jax.value_and_grad(loss))(corners)
 
     c = torch.tensor(corners[None], requires_grad=True)
     h = kornia.geometry.transform.get_perspective_transform(c, torch.from_numpy(
@@ -119,6 +119,6 @@ def test_corner_gradient_matches_kornia_autograd():
     torch_loss.backward()
     expected = c.grad[0].numpy()
 
-    np.testing.assert_allclose(float(loss(corners)), float(torch_loss.detach()), rtol=1e-10)
+    np.testing.assert_allclose(float(our_loss), float(torch_loss.detach()), rtol=1e-10)
     np.testing.assert_allclose(ours, expected, rtol=1e-7, atol=1e-12)
     assert np.abs(expected).max() > 1e-4
