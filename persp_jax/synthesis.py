@@ -89,7 +89,12 @@ def _stack(m: Mat3) -> Array:
 
 
 def _mul(a, b):
-    return 0 if (isinstance(a, int) and a == 0) or (isinstance(b, int) and b == 0) else a * b
+    """`a * b`, skipping the structural zero `0` and the static scale `1.0`."""
+    if (isinstance(a, int) and a == 0) or (isinstance(b, int) and b == 0):
+        return 0
+    if isinstance(a, float) and a == 1.0:
+        return b
+    return a if isinstance(b, float) and b == 1.0 else a * b
 
 
 def _sum(terms):
@@ -170,18 +175,27 @@ class _Conditioned:
 
     def __init__(self, quad: Array, eps: float):
         x0, y0 = quad[..., 0, 0], quad[..., 0, 1]
-        corners = [(quad[..., k, 0] - x0, quad[..., k, 1] - y0) for k in (1, 2, 3)]
+        # one (..., 3, 2) subtraction rather than six: XLA materialises it once instead of
+        # making a separate pass over the batch for every coordinate
+        relative = quad[..., 1:, :] - quad[..., :1, :]
+        corners = [(relative[..., k, 0], relative[..., k, 1]) for k in range(3)]
         size2 = _sum(x * x + y * y for x, y in corners)
         # NaN and Inf make every comparison False, so `ok` needs no separate isfinite pass.
         threshold = _COLLINEAR_EPS_FACTOR * eps * size2
         self.areas = _doubled_areas(*corners)
         ok = functools.reduce(jnp.logical_and, [jnp.abs(a) > threshold for a in self.areas])
-        # The homography does not depend on the conditioning, so it carries no gradient.
-        scale = _power_of_two_below(jnp.sqrt(jax.lax.stop_gradient(jnp.where(ok, size2, 1.0))))
-        inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
+        if quad.dtype == jnp.float64:
+            # float64 holds the degree-10 products for any coordinates up to ~1e30 px, so the
+            # scale is 1 (and XLA drops it): two fewer passes over the batch on the CPU
+            scale = inv_scale = 1.0
+        else:
+            # The homography does not depend on the conditioning, so it carries no gradient.
+            size2_safe = jax.lax.stop_gradient(jnp.where(ok, size2, 1.0))
+            scale = _power_of_two_below(jnp.sqrt(size2_safe))
+            inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
         # double where: the arithmetic downstream only ever sees a valid quad
         self.points: Quad = ((0, 0),) + tuple(
-            (jnp.where(ok, x * inv_scale, sx), jnp.where(ok, y * inv_scale, sy))
+            (jnp.where(ok, _mul(x, inv_scale), sx), jnp.where(ok, _mul(y, inv_scale), sy))
             for (x, y), (sx, sy) in zip(corners, _SAFE_POINTS, strict=True)
         )
         self.centre = (jnp.where(ok, x0, 0.0), jnp.where(ok, y0, 0.0))
@@ -307,7 +321,8 @@ def _denormalise(m: Mat3, src, dst) -> Mat3:
     if src is not None:
         inv, (cx, cy) = src.inv_scale, src.centre
         m = tuple(
-            (r0 * inv, r1 * inv, _sum((r2, -((r0 * inv) * cx), -((r1 * inv) * cy))))
+            (_mul(r0, inv), _mul(r1, inv), _sum((r2, -_mul(_mul(r0, inv), cx),
+                                                 -_mul(_mul(r1, inv), cy))))
             for r0, r1, r2 in m
         )
     return m  # type: ignore[return-value]

@@ -316,8 +316,7 @@ class TestTransformations:
         grad = jax.grad(loss, argnums=(0, 1))
         g = jax.jit(jax.vmap(grad))(self.src, self.dst)
         assert g[0].shape == (3, 4, 2) and bool(jnp.all(jnp.isfinite(g[0])))
-        np.testing.assert_allclose(g[1][0], jax.jit(grad)(self.src[0], self.dst[0])[1],
-                                   rtol=1e-12)
+        np.testing.assert_allclose(g[1][0], grad(self.src[0], self.dst[0])[1], rtol=1e-12)
 
     @pytest.mark.parametrize(
         "name", ["square_to_quad", "quad_to_square", "closed_form", "linear_solve"]
