@@ -18,9 +18,10 @@ towards `+x`, never zero as it would be with `ceil(x)` for the upper tap.
 
 Implementation: the image is padded once (zeros, edge or reflection, 1-4 pixels by mode) and the
 coordinates clipped (or reflected) into the band the padding covers, so every tap is in bounds and
-one `lax.gather` per point reads its whole 2×2 (bilinear) or 4×4 (bicubic) window, with no
-per-tap masks. `"fill"` is the `"zeros"` result plus the fill value times the analytic weight
-that fell outside. Cost: about one pass over the output per channel plus one copy of the image.
+the 2×2 (bilinear) or 4×4 (bicubic) taps of a point are read as a few contiguous runs by
+`lax.gather`, with no per-tap masks. `"fill"` is the `"zeros"` result plus the fill value times
+the analytic weight that fell outside. Cost: about one pass over the output per channel plus one
+copy of the image.
 """
 
 from __future__ import annotations
@@ -117,34 +118,49 @@ def _interpolate(padded: Array, x: Array, y: Array, mode: str, derivative: bool)
     """Value (and d/dx, d/dy if `derivative`) of the interpolant of `padded` (Hp, Wp, C) at (x, y).
 
     Coordinates are in the padded image's frame and every tap is promised to lie inside it (the
-    caller clipped or reflected them). One gather reads the whole `K × K` window of taps of each
-    point from the `(Hp, Wp·C)` view, as `K` rows of `K·C` contiguous values. Shapes: x, y `S`;
-    results `S + (C,)`.
+    caller clipped or reflected them). The `K × K` taps of a point are `K` runs of `K·C`
+    contiguous values of the image. Shapes: x, y `S`; results `S + (C,)`.
     """
     _, wp, channels = padded.shape
     offsets = _TAP_OFFSETS[mode]
     k = len(offsets)
     bx, wx, dwx = _axis_weights(x, mode, derivative)
     by, wy, dwy = _axis_weights(y, mode, derivative)
-    starts = jnp.stack([
-        by.astype(jnp.int32) + offsets[0],
-        (bx.astype(jnp.int32) + offsets[0]) * channels,
-    ], axis=-1)
-    dims = jax.lax.GatherDimensionNumbers(
-        offset_dims=(x.ndim, x.ndim + 1), collapsed_slice_dims=(), start_index_map=(0, 1)
-    )
-    window = jax.lax.gather(
-        padded.reshape(padded.shape[0], wp * channels), starts, dims,
-        slice_sizes=(k, k * channels), mode="promise_in_bounds",
-    ).reshape(x.shape + (k, k, channels))
-    rows = [_combine(wx, window[..., r, :, :]) for r in range(k)]  # each S + (C,)
+    top = by.astype(jnp.int32) + offsets[0]
+    left = (bx.astype(jnp.int32) + offsets[0]) * channels
+    row_length = k * channels
+    # Measured on XLA:CPU (512², 3 channels): the bilinear value alone is fastest as one 2 × 2C
+    # window gathered from the 2-D view; bicubic (5x faster) and the value-with-derivatives pass
+    # (1.2-2x) are fastest as K separate runs of K·C values gathered from the flat 1-D view.
+    if k == 2 and not derivative:
+        dims = jax.lax.GatherDimensionNumbers(
+            offset_dims=(x.ndim, x.ndim + 1), collapsed_slice_dims=(), start_index_map=(0, 1)
+        )
+        window = jax.lax.gather(
+            padded.reshape(padded.shape[0], wp * channels), jnp.stack([top, left], axis=-1), dims,
+            slice_sizes=(k, row_length), mode="promise_in_bounds",
+        ).reshape(x.shape + (k, k, channels))
+        tap_rows = [window[..., r, :, :] for r in range(k)]
+    else:
+        dims = jax.lax.GatherDimensionNumbers(
+            offset_dims=(x.ndim,), collapsed_slice_dims=(), start_index_map=(0,)
+        )
+        flat, start = padded.reshape(-1), top * (wp * channels) + left
+        tap_rows = [
+            jax.lax.gather(
+                flat, (start + r * wp * channels)[..., None], dims, slice_sizes=(row_length,),
+                mode="promise_in_bounds",
+            ).reshape(x.shape + (k, channels))
+            for r in range(k)
+        ]  # K arrays of shape S + (K, C)
+    rows = [_combine(wx, taps) for taps in tap_rows]  # each S + (C,)
     value = _combine(wy, rows)
     if not derivative:
         return value, None, None
-    dvdx = _combine(wy, [_combine(dwx, window[..., r, :, :]) for r in range(k)])
+    dvdx = _combine(wy, [_combine(dwx, taps) for taps in tap_rows])
     dvdy = _combine(dwy, rows)
     # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
-    # materialising the gathered window for three separate loops (measured 1.3x faster)
+    # materialising the gathered taps for three separate loops (measured 1.3x faster)
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
     return value, dvdx, dvdy
 
