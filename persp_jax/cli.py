@@ -270,7 +270,8 @@ def cmd_align(args) -> int:
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: exists and is not a directory")
-    options = {"loss": args.loss, "max_steps": args.max_steps, "levels": args.levels}
+    options = {"loss": args.loss, "robust": args.robust, "max_steps": args.max_steps,
+               "levels": args.levels}
 
     records, failed, unconverged = [], 0, 0
     bar = tqdm(list(zip(args.images, _output_names(args.images), strict=True)), desc="align",
@@ -341,7 +342,7 @@ def cmd_demo(args) -> int:
     template = _rectify(page, truth, h, w)
     # Two pyramid levels are plenty for a start a few pixels off, and compile faster than the
     # default three.
-    options = {"loss": "ssd", "max_steps": 64, "levels": DEMO_LEVELS}
+    options = {"loss": "ssd", "robust": None, "max_steps": 64, "levels": DEMO_LEVELS}
     rng = np.random.default_rng(args.seed)
     start = (truth + rng.normal(0.0, args.sigma, truth.shape)).astype(np.float32)
 
@@ -404,8 +405,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("rectify", help="flatten a photographed quad into a rectangle",
                        description="Flatten the quad --corners of IMAGE into a WxH rectangle.")
-    p.add_argument("image", metavar="IMAGE")
-    p.add_argument("--corners", required=True, type=parse_corners, help=corners_help)
+    p.add_argument("image", metavar="IMAGE", help="the photograph")
+    p.add_argument("--corners", required=True, type=parse_corners, metavar='"x0,y0 ... x3,y3"',
+                   help=corners_help)
     p.add_argument("--size", type=parse_size, metavar="WxH",
                    help="output size (default: the mean lengths of the quad's opposite edges)")
     p.add_argument("-o", "--output", required=True, metavar="OUT",
@@ -419,9 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("align", help="refine where a template sits in each image",
                        description="Refine the corners of TEMPLATE in each IMAGE from the start "
                        "--corners; print them, write the rectified image and an overlay per image.")
-    p.add_argument("template", metavar="TEMPLATE")
-    p.add_argument("images", metavar="IMAGE", nargs="+")
-    p.add_argument("--corners", required=True, type=parse_corners,
+    p.add_argument("template", metavar="TEMPLATE", help="the template image (its whole rectangle)")
+    p.add_argument("images", metavar="IMAGE", nargs="+", help="images to find the template in")
+    p.add_argument("--corners", required=True, type=parse_corners, metavar='"x0,y0 ... x3,y3"',
                    help="the starting guess of the template's corners in the images: "
                    + corners_help)
     p.add_argument("-o", "--output", default=".", metavar="DIR",
@@ -429,6 +431,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", choices=("ssd", "zncc"), default="ssd",
                    help="photometric loss: sum of squared differences, or zero-mean normalised "
                    "cross-correlation, which ignores gain and bias (default: ssd)")
+    p.add_argument("--robust", choices=("charbonnier", "huber"), default=None,
+                   help="robust penalty on the residuals, for partly occluded templates "
+                   "(default: none)")
     p.add_argument("--max-steps", type=_positive_int, default=64, metavar="N",
                    help="solver steps per pyramid level at most (default: 64)")
     p.add_argument("--levels", type=_positive_int, default=None, metavar="N",
