@@ -337,14 +337,26 @@ def test_installed_entry_point(workdir, files):
     exe = str(beside) if beside.exists() else shutil.which("persp-jax")
     assert exe, "the `persp-jax` entry point is not installed: pip install -e ."
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    ok = subprocess.run([exe, "rectify", str(files["rgb"]), "--corners", CORNERS, "-o",
-                         str(workdir / "r.png")], capture_output=True, text=True, env=env,
-                        timeout=120)
-    assert ok.returncode == 0, ok.stderr
-    assert Image.open(workdir / "r.png").mode == "RGB"
     bad = subprocess.run([exe, "rectify", str(files["rgb"]), "--corners", "1,1 2,2 3,3 4,4", "-o",
                           str(workdir / "bad.png")], capture_output=True, text=True, env=env,
                          timeout=120)
     assert bad.returncode == 2
-    assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr  # no JAX warnings either
     assert not (workdir / "bad.png").exists()
+
+
+def test_runs_with_runtime_dependencies_only(workdir, files):
+    """A fresh process rectifies an image without loading matplotlib, kornia, OpenCV or torch
+    (`pip install -e .` does not install them)."""
+    script = (
+        "import sys; from persp_jax import cli; "
+        f"code = cli.main(['rectify', {str(files['rgb'])!r}, '--corners', {CORNERS!r}, "
+        f"'-o', {str(workdir / 'r.png')!r}]); "
+        "print(sorted(m for m in ('matplotlib', 'kornia', 'cv2', 'torch') if m in sys.modules)); "
+        "sys.exit(code)"
+    )
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.strip().splitlines()[-1] == "[]"
+    assert Image.open(workdir / "r.png").mode == "RGB"
