@@ -90,7 +90,7 @@ def photometric_residuals(
     *,
     loss: str = "ssd",
     robust: str | None = None,
-    robust_scale: float = 0.1,
+    robust_scale: float = 0.02,
 ) -> Float[Array, " N*C"]:
     """Residuals `r` with `Σ r² = K · loss`, `K = Σ mask²` (see the module doc).
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -79,6 +80,20 @@ class RefineResult(eqx.Module):
     coverage: Float[Array, ""]
 
 
+class _DampedNewtonInDtype(optx.DampedNewtonDescent):
+    """optimistix's damped-Newton (Levenberg–Marquardt) descent, with the trust-region step size
+    cast to the residuals' dtype.
+
+    optimistix 0.1 creates the step size in JAX's default float dtype; with x64 enabled a float32
+    problem then fails inside lineax ("Vector and operator structures do not match"), since the
+    damping row `sqrt(λ) y` comes out float64. Casting keeps the whole solve in the problem's dtype.
+    """
+
+    def step(self, step_size, state):
+        dtype = jnp.result_type(*jax.tree.leaves(state.f_info.residual))
+        return super().step(jnp.asarray(step_size, dtype), state)
+
+
 @functools.lru_cache(maxsize=32)
 def default_solver(dtype=jnp.float32, rtol: float | None = None,
                    atol: float | None = None) -> optx.LevenbergMarquardt:
@@ -92,11 +107,13 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None,
         jnp.dtype(jnp.float32)])
     # The damped Gauss-Newton system is 8x8: solving it through the normal equations costs a
     # Cholesky of J^T J, where lineax's default QR factorises the whole (N + 8) x 8 Jacobian.
-    return optx.LevenbergMarquardt(
+    linear_solver = lx.Normal(lx.Cholesky())
+    solver = optx.LevenbergMarquardt(
         rtol=default_rtol if rtol is None else float(rtol),
         atol=default_atol if atol is None else float(atol),
-        linear_solver=lx.Normal(lx.Cholesky()),
+        linear_solver=linear_solver,
     )
+    return eqx.tree_at(lambda s: s.descent, solver, _DampedNewtonInDtype(linear_solver))
 
 
 class _Options(eqx.Module):
@@ -146,7 +163,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     # A coarse template level is blurred with its border reflected, the image level with the
     # image's real neighbours: the two differ in the outer pixels of the template, which would
     # bias the coarse optimum. Those pixels get less weight (0, then 1/2, then 1).
-    masks = [m if level == 0 else m * _border_weight(m.shape) for level, m in enumerate(masks)]
+    masks = [m if level == 0 else m * jnp.asarray(_border_weight(m.shape), m.dtype)
+             for level, m in enumerate(masks)]
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
     def level_problem(level):
@@ -214,7 +232,7 @@ def refine_corners(
     mask: Float[ArrayLike, "h w"] | None = None,
     loss: str = "ssd",
     robust: str | None = None,
-    robust_scale: float = 0.1,
+    robust_scale: float = 0.02,
     levels: int | None = None,
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     rtol: float | None = None,

@@ -1,0 +1,190 @@
+"""refine_corners: convergence on a real photograph (float32, float64), illumination with the
+normalised loss, occlusion with the robust loss, vmap = loop with per-element flags, a template
+outside the image, the never-worse guarantee, other optimistix solvers, implicit gradients against
+finite differences, and argument errors.
+
+Kept fast: 64-px templates (2 pyramid levels) cut from a 160-px crop, a few starts, and as few
+distinct (dtype, loss, solver) configurations as possible, since each one compiles once.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+import skimage.data
+
+from persp_jax import refine_corners
+from persp_jax.sampling import sample
+
+S, X0, Y0 = 64, 48, 48
+IMAGE64 = skimage.data.camera()[100:260, 150:310].astype(np.float64) / 255.0
+IMAGE = IMAGE64.astype(np.float32)
+TEMPLATE = IMAGE[Y0:Y0 + S, X0:X0 + S]
+TRUE = np.array([[X0, Y0], [X0 + S - 1, Y0], [X0 + S - 1, Y0 + S - 1], [X0, Y0 + S - 1]],
+                np.float32)
+
+
+def starts(n, sigma, seed=0, dtype=np.float32):
+    rng = np.random.default_rng(seed)
+    return (TRUE + rng.normal(0.0, sigma, (n, 4, 2))).astype(dtype)
+
+
+def corner_error(corners, true=TRUE):
+    return float(np.mean(np.linalg.norm(np.asarray(corners) - true, axis=-1)))
+
+
+@pytest.fixture(scope="module")
+def float32_results():
+    return [refine_corners(TEMPLATE, IMAGE, c) for c in starts(3, 3.0)]
+
+
+def test_converges_float32(float32_results):
+    for c0, r in zip(starts(3, 3.0), float32_results, strict=True):
+        assert corner_error(c0) > 1.5
+        assert corner_error(r.corners) < 0.02
+        assert bool(r.success)
+        assert r.corners.dtype == jnp.float32
+        assert float(r.loss) <= float(r.initial_loss)
+        assert r.num_steps.shape == (2,) and np.all(np.asarray(r.num_steps) >= 1)
+        assert float(r.coverage) == pytest.approx(1.0)
+
+
+def test_homography_maps_template_corners(float32_results):
+    r = float32_results[0]
+    src = np.array([[0, 0], [S - 1, 0], [S - 1, S - 1], [0, S - 1]], np.float64)
+    h = np.asarray(r.homography, np.float64)
+    mapped = (h @ np.c_[src, np.ones(4)].T).T
+    np.testing.assert_allclose(mapped[:, :2] / mapped[:, 2:], np.asarray(r.corners), atol=1e-3)
+
+
+def test_converges_float64():
+    c0 = starts(1, 3.0, seed=1, dtype=np.float64)[0]
+    r = refine_corners(IMAGE64[Y0:Y0 + S, X0:X0 + S], IMAGE64, c0)
+    assert r.corners.dtype == jnp.float64
+    assert bool(r.success)
+    assert corner_error(r.corners) < 1e-4
+
+
+def test_illumination_with_normalised_loss():
+    lit = 1.3 * IMAGE + np.float32(0.1)
+    c0 = starts(1, 3.0, seed=2)[0]
+    zncc = refine_corners(TEMPLATE, lit, c0, loss="zncc")
+    ssd = refine_corners(TEMPLATE, lit, c0)
+    assert bool(zncc.success)
+    assert corner_error(zncc.corners) < 0.02
+    assert corner_error(zncc.corners) < corner_error(ssd.corners)
+
+
+def test_occlusion_with_robust_loss():
+    occluded = TEMPLATE.copy()
+    occluded[:29, :29] = 1.0  # a white patch over 20 % of the template
+    c0 = starts(1, 3.0, seed=3)[0]
+    robust = refine_corners(occluded, IMAGE, c0, robust="charbonnier")
+    ssd = refine_corners(occluded, IMAGE, c0)
+    assert bool(robust.success)
+    assert corner_error(robust.corners) < 0.15
+    assert corner_error(ssd.corners) > 1.0
+    assert corner_error(robust.corners) < corner_error(ssd.corners)
+
+
+def test_vmap_equals_loop_with_per_element_flags(float32_results):
+    c0 = starts(3, 3.0)
+    c0 = np.concatenate([c0, TRUE[None] + 1000.0])  # the last one lies outside the image
+    n = len(c0)
+    batched = jax.vmap(refine_corners)(np.broadcast_to(TEMPLATE, (n, S, S)),
+                                       np.broadcast_to(IMAGE, (n,) + IMAGE.shape), c0)
+    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 2)
+    np.testing.assert_array_equal(np.asarray(batched.success), [True, True, True, False])
+    for k, r in enumerate(float32_results):
+        np.testing.assert_allclose(np.asarray(batched.corners[k]), np.asarray(r.corners),
+                                   atol=1e-3)
+        np.testing.assert_array_equal(np.asarray(batched.num_steps[k]), np.asarray(r.num_steps))
+    np.testing.assert_array_equal(np.asarray(batched.corners[-1]), c0[-1])
+
+
+def test_template_outside_image():
+    c0 = TRUE + np.float32(1000.0)
+    r = refine_corners(TEMPLATE, IMAGE, c0)
+    for leaf in jax.tree.leaves(r):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    assert not bool(r.success)
+    np.testing.assert_array_equal(np.asarray(r.corners), c0)
+    assert float(r.coverage) == 0.0
+
+
+def test_never_worse_than_the_start():
+    # a gradient descent with an absurd learning rate throws the corners far away
+    wild = optx.GradientDescent(learning_rate=1e4, rtol=1e-5, atol=1e-5)
+    c0 = starts(1, 3.0, seed=4)[0]
+    r = refine_corners(TEMPLATE, IMAGE, c0, solver=wild, levels=1, max_steps=5)
+    assert not bool(r.success)
+    np.testing.assert_array_equal(np.asarray(r.corners), c0)
+    assert float(r.loss) == float(r.initial_loss)
+    assert np.all(np.isfinite(np.asarray(r.homography)))
+
+
+def test_other_least_squares_solver():
+    c0 = starts(1, 1.0, seed=5)[0]
+    solver = optx.GaussNewton(rtol=1e-5, atol=1e-3)
+    r = refine_corners(TEMPLATE, IMAGE, c0, solver=solver, levels=1)
+    assert bool(r.success)
+    assert corner_error(r.corners) < 0.02
+
+
+def test_implicit_gradients_match_finite_differences():
+    # A sub-pixel template (offset 0.3, 0.2 px) so that the optimum is not on the integer grid
+    # where the bilinear interpolant has kinks; float64 and tight tolerances so the solve is
+    # converged far below the finite-difference step.
+    s, x0, y0 = 32, 60.3, 50.2
+    ys, xs = np.mgrid[0:s, 0:s].astype(np.float64)
+    image = jnp.asarray(IMAGE64)
+    template, _ = sample(image, jnp.asarray(xs + x0), jnp.asarray(ys + y0))
+    true = np.array([[x0, y0], [x0 + s - 1, y0], [x0 + s - 1, y0 + s - 1], [x0, y0 + s - 1]])
+    c0 = jnp.asarray(true + np.random.default_rng(6).normal(0, 0.3, (4, 2)))
+    weights = jnp.asarray(np.random.default_rng(7).normal(size=(4, 2)))
+
+    def f(template, image, corners):
+        r = refine_corners(template, image, corners, levels=1, rtol=1e-12, atol=1e-12,
+                           max_steps=100)
+        return jnp.sum(weights * r.corners)
+
+    r = refine_corners(template, image, c0, levels=1, rtol=1e-12, atol=1e-12, max_steps=100)
+    assert bool(r.success) and corner_error(r.corners, true) < 1e-6
+    grads = jax.grad(f, argnums=(0, 1, 2))(template, image, c0)
+    rng = np.random.default_rng(8)
+    eps = 1e-5
+    for k, (arg, grad) in enumerate(zip((template, image), grads[:2], strict=True)):
+        direction = jnp.asarray(rng.normal(size=arg.shape))
+        args = [template, image, c0]
+        args[k] = arg + eps * direction
+        plus = f(*args)
+        args[k] = arg - eps * direction
+        minus = f(*args)
+        fd = (plus - minus) / (2 * eps)
+        assert np.isfinite(np.asarray(grad)).all()
+        assert float(jnp.sum(grad * direction)) == pytest.approx(float(fd), rel=1e-4, abs=1e-7)
+    # locally, the optimum does not depend on where the solve started
+    np.testing.assert_allclose(np.asarray(grads[2]), 0.0, atol=1e-12)
+
+
+def test_bad_inputs():
+    c0 = TRUE
+    with pytest.raises(ValueError, match="channels"):
+        refine_corners(np.zeros((S, S, 3), np.float32), IMAGE, c0)
+    with pytest.raises(ValueError, match="channels"):
+        refine_corners(np.zeros((S, S, 3), np.float32), np.zeros((99, 99, 2), np.float32), c0)
+    with pytest.raises(ValueError, match="too small for 5 pyramid levels"):
+        refine_corners(TEMPLATE, IMAGE, c0, levels=5)
+    with pytest.raises(ValueError, match="too small"):
+        refine_corners(TEMPLATE[:6, :6], IMAGE, c0)
+    with pytest.raises(ValueError, match="corners"):
+        refine_corners(TEMPLATE, IMAGE, c0[:3])
+    with pytest.raises(ValueError, match="corners"):
+        refine_corners(TEMPLATE, IMAGE, np.stack([c0, c0]))
+    with pytest.raises(ValueError, match="mask"):
+        refine_corners(TEMPLATE, IMAGE, c0, mask=np.ones((S, S + 1)))
+    with pytest.raises(ValueError, match="loss"):
+        refine_corners(TEMPLATE, IMAGE, c0, loss="l2")
+    with pytest.raises(ValueError, match="rtol"):
+        refine_corners(TEMPLATE, IMAGE, c0, solver=optx.GaussNewton(1e-5, 1e-5), rtol=1e-3)
