@@ -4,8 +4,8 @@ Cases: a 512×512×3 image, a batch of 16 of them, and a 1920×1080×3 image. Fo
 warp (persp_jax jitted, kornia `warp_perspective` under `no_grad`, OpenCV `warpPerspective`, one
 call per image), and value-and-gradient of a photometric loss w.r.t. the four corners (persp_jax
 `jax.value_and_grad` through `quad_to_quad`; kornia forward + backward through
-`get_perspective_transform` + `warp_perspective`). Steady state: compilation is excluded, medians
-of repeated runs are printed with the ratios.
+`get_perspective_transform` + `warp_perspective`). Steady state: compilation is excluded; medians
+of repeated runs, wall clock and process CPU time, are printed with the ratios.
 
 Run: `python bench/warp.py` (about two minutes on a 2-core CPU).
 """
@@ -28,23 +28,31 @@ cv2.setNumThreads(2)
 
 BUDGET_S = 1.5  # per measurement, after warm-up
 MAX_REPEATS = 50
+OURS_VG = "persp_jax value+grad (corners)"
+KORNIA_FB = "kornia forward+backward (corners)"
 
 
-def median_ms(fn, *args) -> float:
+def median_ms(fn, *args) -> tuple[float, float]:
+    """Median wall-clock and median process CPU time (all threads) of one call, in ms.
+
+    CPU time is printed too because this machine is shared: under contention the wall clock of a
+    2-thread computation mostly measures the wait for a free core.
+    """
     jax.block_until_ready(fn(*args))  # warm-up (and compilation)
     start = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - start
     repeats = int(np.clip(BUDGET_S / max(first, 1e-6), 5, MAX_REPEATS))
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return 1e3 * float(np.median(times))
+        wall.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - start_cpu)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
-def case(name: str, batch: int, height: int, width: int) -> list[tuple[str, float]]:
+def case(name: str, batch: int, height: int, width: int) -> list[tuple[str, tuple[float, float]]]:
     rng = np.random.default_rng(0)
     images = rng.random((batch, height, width, 3), dtype=np.float32)
     template = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]],
@@ -94,18 +102,19 @@ def case(name: str, batch: int, height: int, width: int) -> list[tuple[str, floa
         ("persp_jax forward", median_ms(fwd, squeeze(j_images), squeeze(j_hs))),
         ("kornia forward", median_ms(kornia_fwd)),
         ("OpenCV forward", median_ms(opencv_fwd)),
-        ("persp_jax value+grad (corners)",
+        (OURS_VG,
          median_ms(value_and_grad, squeeze(j_corners), squeeze(j_images), squeeze(j_target))),
-        ("kornia forward+backward (corners)", median_ms(kornia_fwd_bwd)),
+        (KORNIA_FB, median_ms(kornia_fwd_bwd)),
     ]
-    print(f"\n{name}")
-    for label, ms in results:
-        print(f"  {label:36s} {ms:9.2f} ms")
-    t = dict(results)
-    print(f"  ratios: kornia/persp_jax forward {t['kornia forward'] / t['persp_jax forward']:.2f}x,"
-          f" persp_jax/OpenCV forward {t['persp_jax forward'] / t['OpenCV forward']:.2f}x,"
-          f" kornia/persp_jax fwd+bwd "
-          f"{t['kornia forward+backward (corners)'] / t['persp_jax value+grad (corners)']:.2f}x")
+    print(f"\n{name}{'':26s}   wall ms    cpu ms")
+    for label, (wall, cpu) in results:
+        print(f"  {label:36s} {wall:9.2f} {cpu:9.2f}")
+    for clock, i in (("wall", 0), ("cpu", 1)):
+        t = {label: times[i] for label, times in results}
+        print(f"  ratios ({clock}): kornia/persp_jax forward "
+              f"{t['kornia forward'] / t['persp_jax forward']:.2f}x, "
+              f"persp_jax/OpenCV forward {t['persp_jax forward'] / t['OpenCV forward']:.2f}x, "
+              f"kornia/persp_jax fwd+bwd {t[KORNIA_FB] / t[OURS_VG]:.2f}x")
     return results
 
 
