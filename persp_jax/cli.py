@@ -2,8 +2,8 @@
 
 ```
 persp-jax rectify IMAGE --corners "x0,y0 x1,y1 x2,y2 x3,y3" [--size WxH] -o OUT
-persp-jax align TEMPLATE IMAGE... --corners "x0,y0 ..." [-o DIR] [--json]
-persp-jax demo [-o DIR]
+persp-jax align TEMPLATE IMAGE... --corners "x0,y0 ..." [-o DIR] [--json] [--loss ssd|zncc]
+persp-jax demo [-o DIR] [--sigma PX] [--seed N]
 ```
 
 Corners are pixel coordinates `(x, y)` (x to the right, y down, pixel centres at integers) in the
@@ -15,8 +15,9 @@ refines on the luminance of template and image, and writes the rectified image i
 own colour. Output images are 8-bit, in the format their extension names.
 
 Exit status: 0 on success; 1 when `align` could not read some images (each is reported on stderr
-and skipped, the others' results are written) or a refinement did not converge; 2 for bad input
-(a missing or unreadable file, malformed corners, a degenerate quad, an impossible size), with
+and skipped, the others' results are written) or a refinement did not converge, or when the
+demo's refined corners are not within 1 px of the truth; 2 for bad input (a missing or
+unreadable file, malformed corners, a degenerate or non-convex quad, an impossible size), with
 one line on stderr and no output file written.
 """
 
