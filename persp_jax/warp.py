@@ -78,11 +78,12 @@ def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4
 
 
 def _backproject(h: Array, front: Array, out_shape: tuple[int, int], dtype) -> tuple[Array, Array]:
-    """Source coordinates `(u, v)` of every output pixel, shape `out_shape`; NaN where invalid.
+    """Source coordinates `(u, v)` of every output pixel, shape `out_shape`; +Inf where invalid.
 
     `h` is one `(3, 3)` matrix and `front` one `(2,)` source point on the side counted as in
-    front. The NaNs are constants put in by `where` (never produced by arithmetic), so they carry
-    no gradient; `sample` reads non-finite coordinates as invalid.
+    front. The infinities are constants put in by `where` (never produced by arithmetic), so they
+    carry no gradient; `sample` reads non-finite coordinates as invalid. (Inf, not NaN, so that
+    `jax_debug_nans` stays quiet.)
     """
     adj = adjugate(h)
     # Orientation: (H p)_3 at the front point, times det H, fixes which sign of the back-projected
@@ -104,7 +105,7 @@ def _backproject(h: Array, front: Array, out_shape: tuple[int, int], dtype) -> t
     w_safe = jnp.where(in_front, w, 1.0)  # double where: no 1/0 in the value or the gradient
     u = (m[0, 0] * x + m[0, 1] * y + m[0, 2]) / w_safe
     v = (m[1, 0] * x + m[1, 1] * y + m[1, 2]) / w_safe
-    return jnp.where(in_front, u, jnp.nan), jnp.where(in_front, v, jnp.nan)
+    return jnp.where(in_front, u, jnp.inf), jnp.where(in_front, v, jnp.inf)
 
 
 def _broadcast_vmap(fn, batch: tuple[int, ...], *args: Array):
