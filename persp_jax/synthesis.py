@@ -328,22 +328,24 @@ def _denormalise(m: Mat3, src, dst) -> Mat3:
     return m  # type: ignore[return-value]
 
 
-def _normalise_scale(m: Mat3) -> Mat3:
-    """Scale so that `H[2, 2] = 1`, or so the largest entry is 1 where `H[2, 2]` is (nearly) 0."""
-    h22 = m[2][2]
-    largest = functools.reduce(jnp.maximum, [jnp.abs(v) for row in m for v in row])
-    finfo = jnp.finfo(h22.dtype)
+def _finish(m: Mat3, degenerate: Array) -> Array:
+    """Stack `m` and scale it so that `H[2, 2] = 1`, or so that the largest entry is 1 where
+    `H[2, 2]` is (nearly) 0; the zero matrix where `degenerate`.
+
+    On the stacked `(..., 3, 3)` array, not entry by entry: XLA then materialises the nine entries
+    once, in one pass, for the max, the divisor and the product to read (entry by entry, every
+    entry got its own pass over the batch, recomputing the closed form: twice the time).
+    """
+    h = _stack(m)
+    h22 = h[..., 2, 2]
+    largest = jnp.max(jnp.abs(h), axis=(-2, -1))
+    finfo = jnp.finfo(h.dtype)
     usable = jnp.abs(h22) > finfo.eps * largest
     # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
     divisor = jnp.where(usable, h22, jnp.where(largest > finfo.tiny, largest, 1.0))
-    inverse = 1.0 / divisor
-    return tuple(tuple(v * inverse for v in row) for row in m)  # type: ignore[return-value]
-
-
-def _finish(m: Mat3, degenerate: Array) -> Array:
-    # zero entry by entry: a where on the stacked matrix would recompute the flag for every entry
-    m = _normalise_scale(m)
-    return _stack(tuple(tuple(jnp.where(degenerate, 0.0, v) for v in row) for row in m))
+    # a degenerate quad's stand-in matrix is finite, so a zero scale zeroes it, gradient included
+    scale = jnp.where(degenerate, 0.0, 1.0 / divisor)
+    return h * scale[..., None, None]
 
 
 def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
