@@ -161,15 +161,16 @@ def _doubled_areas(p1, p2, p3) -> tuple[Array, Array, Array, Array]:
 
 
 class _Conditioned:
-    """A quad moved so that corner 0 is the origin and scaled by a power of two to about unit size,
-    plus whether it is degenerate.
+    """A quad moved so that corner 0 is the origin (and in float32 scaled by a power of two to
+    about unit size), plus whether it is degenerate.
 
     `points = (quad - centre) / scale`, corner by corner, with `centre` = corner 0: corner 0 then
     becomes the structural zero `(0, 0)`, which drops a quarter of the closed form's arithmetic.
     The differences are exact in the float64 that float32 input is computed in, and scaling by a
-    power of two is exact, so the conditioning itself loses nothing; the scale keeps the degree-9
-    products of `quad_to_quad` clear of overflow and underflow in float32 too. Degenerate quads are
-    replaced by the unit square (`centre` 0, `scale` 1) so that the arithmetic downstream, and its
+    power of two is exact, so the conditioning itself loses nothing. The scale only keeps the
+    degree-10 products of `quad_to_quad` clear of overflow and underflow, so it is applied in
+    float32 compute (backends without float64) and is the static `1.0` in float64. Degenerate
+    quads are replaced by the unit square (`centre` 0) so that the arithmetic downstream, and its
     gradient, stays finite (the caller zeroes their result).
     """
 
