@@ -126,3 +126,14 @@ class LevelResidual(eqx.Module):
         values, valid = self.warped(y, data)
         return photometric_residuals(data.template, values, data.mask, valid, loss=self.loss,
                                      robust=self.robust, robust_scale=self.robust_scale)
+
+    def loss_and_coverage(self, y: Array, data: LevelData) -> tuple[Array, Array]:
+        """The loss (`Σ r² / Σ mask²`) and the fraction of the template's weight inside the image,
+        from one warp."""
+        values, valid = self.warped(y, data)
+        r = photometric_residuals(data.template, values, data.mask, valid, loss=self.loss,
+                                  robust=self.robust, robust_scale=self.robust_scale)
+        mask2 = jnp.square(data.mask)
+        total = jnp.sum(mask2)
+        loss = jnp.sum(jnp.square(r)) / jnp.maximum(total, 1.0)
+        return loss, jnp.sum(mask2 * jnp.square(valid)) / jnp.maximum(total, 1e-12)

@@ -49,7 +49,7 @@ _DEFAULT_TOLERANCES = {
     jnp.dtype(jnp.float32): (1e-5, 1e-3),
     jnp.dtype(jnp.float64): (1e-8, 1e-6),
 }
-_DEFAULT_MAX_STEPS = 64
+_DEFAULT_MAX_STEPS = 40
 # With the default solver, the levels above the finest use tolerances this much looser: they only
 # need to bring the corners well inside the next level's basin.
 _COARSE_TOLERANCE_FACTOR = 10.0
@@ -140,17 +140,6 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return ramp(shape[0])[:, None] * ramp(shape[1])[None, :]
 
 
-def _coverage(residual: LevelResidual, corners: Array, data: LevelData) -> Array:
-    _, valid = residual.warped(corners, data)
-    mask2 = jnp.square(data.mask)
-    return jnp.sum(mask2 * jnp.square(valid)) / jnp.maximum(jnp.sum(mask2), 1e-12)
-
-
-def _loss(residual: LevelResidual, corners: Array, data: LevelData) -> Array:
-    own = jnp.maximum(jnp.sum(jnp.square(data.mask)), 1.0)
-    return jnp.sum(jnp.square(residual(corners, data))) / own
-
-
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     dtype = corners.dtype
@@ -192,12 +181,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         num_steps.append(sol.stats["num_steps"])
         level_success.append((sol.result == optx.RESULTS.successful) & finite)
 
-    # residual and data of level 0 are the last ones built
-    initial_loss = _loss(residual, corners, data)
-    loss = _loss(residual, y, data)
-    coverage = _coverage(residual, y, data)
+    # residual and data of level 0 are the last ones built; both corner sets in one warp
+    losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
+        jnp.stack([corners, y]), data)
+    initial_loss, loss = losses[0], losses[1]
     accepted = (jnp.isfinite(loss) & (loss <= initial_loss)
-                & (coverage >= options.min_coverage))
+                & (coverages[1] >= options.min_coverage))
     refined = jnp.where(accepted, y, corners)
     return RefineResult(
         corners=refined,
@@ -207,7 +196,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         success=accepted & level_success[-1],
         num_steps=jnp.stack(num_steps),
         level_success=jnp.stack(level_success),
-        coverage=jnp.where(accepted, coverage, _coverage(residual, corners, data)),
+        coverage=jnp.where(accepted, coverages[1], coverages[0]),
     )
 
 

@@ -1,0 +1,224 @@
+"""Benchmark: photometric corner refinement against OpenCV's findTransformECC and kornia's
+ImageRegistrator, following DESIGN.md §6 (Baker–Matthews protocol) on skimage.data photographs.
+
+A template is cut from a photograph at a known rectangle (its true corners); the initial corners
+are the true ones plus Gaussian noise of σ px per coordinate; a trial converges when the mean
+corner error ends under 1 px. Per template size, variant and σ: convergence frequency, median
+final corner error (over all trials), median time per refinement, for persp_jax.refine_corners
+(default pyramid, Levenberg–Marquardt) and cv2.findTransformECC(MOTION_HOMOGRAPHY) on the very same
+trials, in the same process. ECC gets the same pyramid-free start (the homography of the initial
+corners), OpenCV's default criteria (50 iterations, eps 1e-3) and gaussFiltSize=5 (its Gaussian
+pre-blur). Variants: clean; noise (σ_n = 0.03 added to template and image independently);
+illumination (image · 1.3 + 0.1; persp_jax uses loss="zncc", ECC is invariant by construction);
+occlusion (a random square of 20 % of the template replaced by noise; persp_jax uses
+robust="charbonnier"). Also: first-call compile time per configuration, the per-item time of a
+jitted, vmapped batch of 64 (against ECC one by one on the same 64), and kornia's
+ImageRegistrator (Adam on L1 over 5 levels) on a few trials: it always starts from the identity, so
+it is given the image rectified by the initial corners and the residual homography is composed back.
+
+Run: python bench/refine.py [--trials 100] [--kornia-trials 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import skimage.color
+import skimage.data
+
+import persp_jax as pj
+
+SIGMAS = (1, 2, 4, 8, 12, 16)
+VARIANTS = ("clean", "noise", "illumination", "occlusion")
+OPTIONS = {"clean": {}, "noise": {}, "illumination": {"loss": "zncc"},
+           "occlusion": {"robust": "charbonnier"}}
+MARGIN = 40
+
+
+def photographs() -> list[np.ndarray]:
+    camera = skimage.data.camera().astype(np.float32) / 255.0
+    astronaut = skimage.color.rgb2gray(skimage.data.astronaut()).astype(np.float32)
+    return [camera, astronaut]
+
+
+def rectangle_corners(x0: int, y0: int, s: int) -> np.ndarray:
+    return np.array([[x0, y0], [x0 + s - 1, y0], [x0 + s - 1, y0 + s - 1], [x0, y0 + s - 1]],
+                    np.float32)
+
+
+class Trial:
+    """One template, image, true and initial corners (float32)."""
+
+    def __init__(self, rng, images, size, sigma, variant):
+        image = images[rng.integers(len(images))]
+        h, w = image.shape
+        x0 = int(rng.integers(MARGIN, w - size - MARGIN))
+        y0 = int(rng.integers(MARGIN, h - size - MARGIN))
+        template = image[y0:y0 + size, x0:x0 + size].copy()
+        if variant == "noise":
+            template = template + rng.normal(0, 0.03, template.shape).astype(np.float32)
+            image = image + rng.normal(0, 0.03, image.shape).astype(np.float32)
+        elif variant == "illumination":
+            image = 1.3 * image + np.float32(0.1)
+        elif variant == "occlusion":
+            side = int(round(np.sqrt(0.2) * size))
+            ox, oy = rng.integers(0, size - side, 2)
+            template[oy:oy + side, ox:ox + side] = rng.random((side, side)).astype(np.float32)
+        self.template, self.image = template, image
+        self.true = rectangle_corners(x0, y0, size)
+        self.start = (self.true + rng.normal(0, sigma, (4, 2))).astype(np.float32)
+
+
+def error(corners, true) -> float:
+    return float(np.mean(np.linalg.norm(np.asarray(corners, np.float64) - true, axis=-1)))
+
+
+def run_ours(trial, options):
+    t = time.perf_counter()
+    r = pj.refine_corners(trial.template, trial.image, trial.start, **options)
+    corners = np.asarray(r.corners)  # blocks
+    return corners, time.perf_counter() - t
+
+
+def run_ecc(trial):
+    s = trial.template.shape[0]
+    src = rectangle_corners(0, 0, s)
+    warp = cv2.getPerspectiveTransform(src, trial.start).astype(np.float32)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-3)
+    t = time.perf_counter()
+    try:
+        _, warp = cv2.findTransformECC(trial.template, trial.image, warp, cv2.MOTION_HOMOGRAPHY,
+                                       criteria, None, 5)
+        corners = cv2.perspectiveTransform(src[None], warp)[0]
+    except cv2.error:  # "the algorithm stopped before its convergence"
+        corners = trial.start
+    return corners, time.perf_counter() - t
+
+
+def summary(errors, times) -> tuple[float, float, float]:
+    errors = np.asarray(errors)
+    return 100.0 * np.mean(errors < 1.0), float(np.median(errors)), 1e3 * float(np.median(times))
+
+
+def bench_accuracy(args, images, rng):
+    print(f"\n## Convergence (trials={args.trials} per cell; conv = mean corner error < 1 px)")
+    print("| size | variant | σ | ours conv % | ECC conv % | ours med err px | ECC med err px"
+          " | ours ms | ECC ms | time ratio ours/ECC |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for size in args.sizes:
+        for variant in args.variants:
+            options = OPTIONS[variant]
+            warm = Trial(rng, images, size, 1.0, variant)
+            t = time.perf_counter()
+            run_ours(warm, options)
+            print(f"<!-- first call (trace + compile), size {size}, {variant}: "
+                  f"{time.perf_counter() - t:.1f} s -->", flush=True)
+            sigmas = SIGMAS if variant == "clean" else args.variant_sigmas
+            for sigma in sigmas:
+                ours_e, ours_t, ecc_e, ecc_t = [], [], [], []
+                for _ in range(args.trials):
+                    trial = Trial(rng, images, size, sigma, variant)
+                    c, dt = run_ours(trial, options)
+                    ours_e.append(error(c, trial.true))
+                    ours_t.append(dt)
+                    c, dt = run_ecc(trial)
+                    ecc_e.append(error(c, trial.true))
+                    ecc_t.append(dt)
+                oc, oe, ot = summary(ours_e, ours_t)
+                ec, ee, et = summary(ecc_e, ecc_t)
+                print(f"| {size} | {variant} | {sigma} | {oc:.0f} | {ec:.0f} | {oe:.4f} | {ee:.4f}"
+                      f" | {ot:.1f} | {et:.1f} | {ot / et:.2f} |", flush=True)
+
+
+def bench_batch(images, rng, size=128, sigma=4.0, n=64):
+    trials = [Trial(rng, images[:1], size, sigma, "clean") for _ in range(n)]
+    templates = jnp.asarray(np.stack([t.template for t in trials]))
+    starts = jnp.asarray(np.stack([t.start for t in trials]))
+    batched = jax.jit(jax.vmap(pj.refine_corners, in_axes=(0, None, 0)))
+    image = jnp.asarray(images[0])
+    t = time.perf_counter()
+    jax.block_until_ready(batched(templates, image, starts))
+    compile_s = time.perf_counter() - t
+    times = []
+    for _ in range(3):
+        t = time.perf_counter()
+        out = jax.block_until_ready(batched(templates, image, starts))
+        times.append(time.perf_counter() - t)
+    per_item = 1e3 * min(times) / n
+    ecc = [run_ecc(trial) for trial in trials]
+    ecc_ms = 1e3 * float(np.median([dt for _, dt in ecc]))
+    ours_err = [error(c, trial.true) for c, trial in zip(np.asarray(out.corners), trials,
+                                                       strict=True)]
+    ecc_err = [error(c, trial.true) for (c, _), trial in zip(ecc, trials, strict=True)]
+    print(f"\n## vmapped batch of {n} ({size} px, σ = {sigma:g}, clean)")
+    print(f"compile {compile_s:.1f} s; ours {per_item:.2f} ms/item (best of 3), "
+          f"ECC one by one {ecc_ms:.2f} ms/item (median): ratio {per_item / ecc_ms:.2f}; "
+          f"conv ours {100 * np.mean(np.asarray(ours_err) < 1):.0f} %, "
+          f"ECC {100 * np.mean(np.asarray(ecc_err) < 1):.0f} %; "
+          f"success flags {int(np.sum(np.asarray(out.success)))}/{n}")
+
+
+def bench_kornia(images, rng, trials, size=256, sigma=4.0):
+    import kornia.geometry as kg
+    import torch
+
+    torch.set_num_threads(2)
+    print(f"\n## kornia ImageRegistrator ({size} px, σ = {sigma:g}, clean, {trials} trials)")
+    print("| trial | kornia err px | kornia s | ours err px | ours ms | ECC err px | ECC ms |")
+    print("|---|---|---|---|---|---|---|")
+    ratios = []
+    run_ours(Trial(rng, images, size, sigma, "clean"), {})  # compiled before timing
+    for k in range(trials):
+        trial = Trial(rng, images, size, sigma, "clean")
+        src = rectangle_corners(0, 0, size)
+        h0 = cv2.getPerspectiveTransform(src, trial.start).astype(np.float64)
+        rectified = cv2.warpPerspective(trial.image, h0, (size, size),
+                                        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        to_torch = functools.partial(lambda a: torch.from_numpy(a)[None, None])
+        registrator = kg.ImageRegistrator("homography")
+        t = time.perf_counter()
+        # the model maps destination (template) to source (rectified image), normalised coords
+        model = registrator.register(to_torch(rectified), to_torch(trial.template))
+        kornia_s = time.perf_counter() - t
+        norm = np.array([[2 / (size - 1), 0, -1], [0, 2 / (size - 1), -1], [0, 0, 1]])
+        residual = np.linalg.inv(norm) @ model.detach().numpy()[0].astype(np.float64) @ norm
+        h = h0 @ residual
+        corners = cv2.perspectiveTransform(src[None].astype(np.float64), h)[0]
+        ours, ours_t = run_ours(trial, {})
+        ecc, ecc_t = run_ecc(trial)
+        ratios.append(kornia_s / ours_t)
+        print(f"| {k} | {error(corners, trial.true):.3f} | {kornia_s:.2f} | "
+              f"{error(ours, trial.true):.4f} | {1e3 * ours_t:.1f} | {error(ecc, trial.true):.4f}"
+              f" | {1e3 * ecc_t:.1f} |", flush=True)
+    print(f"kornia / ours time ratio (median): {np.median(ratios):.0f}x")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--trials", type=int, default=100)
+    parser.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--variant-sigmas", type=float, nargs="+", default=[2.0, 8.0])
+    parser.add_argument("--kornia-trials", type=int, default=3)
+    parser.add_argument("--skip-batch", action="store_true")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    images = photographs()
+    print(f"# bench/refine.py — jax {jax.__version__} ({jax.default_backend()}), "
+          f"OpenCV {cv2.__version__}, float32")
+    bench_accuracy(args, images, rng)
+    if not args.skip_batch:
+        bench_batch(images, rng)
+    if args.kornia_trials:
+        bench_kornia(images, rng, args.kornia_trials)
+
+
+if __name__ == "__main__":
+    main()
