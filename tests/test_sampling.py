@@ -159,10 +159,13 @@ def test_check_grads_image_and_coordinates(mode):
     # so that each derivative is compiled once
     x, y = X[:30] + 0.013, Y[:30] + 0.021
 
+    # bicubic: the padding code is shared with bilinear, two paddings keep its compile short
+    paddings = PADDINGS if mode == "bilinear" else ("zeros", "reflection")
+
     def f(image, x, y):
         return jnp.stack([
             _sample(image, x, y, mode=mode, padding=padding, fill_value=0.3)[0]
-            for padding in PADDINGS
+            for padding in paddings
         ])
 
     check_grads(jax.jit(f), (IMAGE, x, y), order=1, modes=["fwd", "rev"], eps=1e-6)
