@@ -24,7 +24,7 @@ from jaxtyping import ArrayLike, Float
 
 from ._checks import compute_dtype
 
-__all__ = ["MIN_LEVEL_SIZE", "default_levels", "from_level", "gaussian_pyramid", "pyr_down",
+__all__ = ["MIN_LEVEL_SIZE", "blur", "default_levels", "from_level", "gaussian_pyramid", "pyr_down",
            "to_level"]
 
 # The smallest side, in pixels, that a template may have at the coarsest level of a pyramid. A
@@ -71,6 +71,19 @@ def _blur_axis(image: Array, axis: int) -> Array:
     return total
 
 
+def blur(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "H W *C"]:
+    """The pyramid's binomial blur `(1, 4, 6, 4, 1) / 16` along both axes, without decimation
+    (border reflected about the edge pixels): `cv2.GaussianBlur(image, (5, 5), 0)`'s kernel.
+
+    **Arguments:** `image`, shape `(H, W)` or `(H, W, C)`. **Returns:** the same shape.
+    """
+    img = jnp.asarray(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    dtype, out_dtype = compute_dtype(img.dtype)
+    return _blur_axis(_blur_axis(img.astype(dtype), 0), 1).astype(out_dtype)
+
+
 def pyr_down(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
     """One pyramid step: binomial blur, then keep the even rows and columns.
 
@@ -83,10 +96,7 @@ def pyr_down(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
     img = jnp.asarray(image)
     if img.ndim not in (2, 3):
         raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
-    dtype, out_dtype = compute_dtype(img.dtype)
-    img = img.astype(dtype)
-    blurred = _blur_axis(_blur_axis(img, 0), 1)
-    return blurred[::2, ::2].astype(out_dtype)
+    return blur(img)[::2, ::2]
 
 
 def gaussian_pyramid(image: Float[ArrayLike, "H W *C"], levels: int) -> list[Array]:

@@ -32,6 +32,7 @@ from ._residuals import LevelData, LevelResidual, corners_homography
 from .losses import LOSSES, ROBUST
 from .pyramid import (
     MIN_LEVEL_SIZE,
+    blur,
     default_levels,
     from_level,
     gaussian_pyramid,
@@ -123,6 +124,7 @@ class _Options(eqx.Module):
     robust_scale: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
     min_coverage: float = eqx.field(static=True)
+    prefilter: bool = eqx.field(static=True)
 
 
 def _level_grid(height: int, width: int, level: int, dtype) -> Array:
@@ -133,17 +135,22 @@ def _level_grid(height: int, width: int, level: int, dtype) -> Array:
 
 
 def _border_weight(shape: tuple[int, int]) -> np.ndarray:
-    """`(h, w)` weights 0 on the outermost ring of pixels, 1/2 on the next, 1 inside."""
-    def ramp(n):
+    """`(h, w)` weights 0 on the two outermost rings of pixels (which the 5-tap blur mixes with
+    the reflected border), 1 inside."""
+    def inner(n):
         d = np.minimum(np.arange(n), np.arange(n)[::-1])
-        return np.clip(d / 2.0, 0.0, 1.0)
-    return ramp(shape[0])[:, None] * ramp(shape[1])[None, :]
+        return (d >= 2).astype(np.float64)
+    return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     dtype = corners.dtype
     height, width, channels = template.shape
+    if options.prefilter:
+        # as ECC's gaussFiltSize: a light blur of the finest level smooths the kinks that the
+        # bilinear interpolant of a noisy image puts into the loss
+        template, image = blur(template), blur(image)
     templates = gaussian_pyramid(template, options.levels)
     images = gaussian_pyramid(image, options.levels)
     masks = [mask]
@@ -151,8 +158,9 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         masks.append(pyr_down(masks[-1]))
     # A coarse template level is blurred with its border reflected, the image level with the
     # image's real neighbours: the two differ in the outer pixels of the template, which would
-    # bias the coarse optimum. Those pixels get less weight (0, then 1/2, then 1).
-    masks = [m if level == 0 else m * jnp.asarray(_border_weight(m.shape), m.dtype)
+    # bias the optimum. Those pixels get no weight.
+    masks = [m if level == 0 and not options.prefilter
+             else m * jnp.asarray(_border_weight(m.shape), m.dtype)
              for level, m in enumerate(masks)]
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
@@ -228,6 +236,7 @@ def refine_corners(
     atol: float | None = None,
     max_steps: int = _DEFAULT_MAX_STEPS,
     min_coverage: float = 0.25,
+    prefilter: bool = True,
 ) -> RefineResult:
     """Refine where a template's corners lie in an image, against a photometric loss.
 
@@ -251,6 +260,10 @@ def refine_corners(
     - `solver`: any optimistix least-squares solver or minimiser; default
       `default_solver(dtype, rtol, atol)` (Levenberg–Marquardt). Reuse the same object across
       calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
+    - `prefilter`: blur the finest level too (the pyramid's 5-tap binomial kernel, as ECC's
+      `gaussFiltSize=5`), which keeps noisy images from stalling the solver; its outer template
+      pixels are then down-weighted as at the coarse levels. Clean, exact crops converge to the
+      same corners either way.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
@@ -317,6 +330,7 @@ def refine_corners(
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
-    options = _Options(levels, loss, robust, float(robust_scale), max_steps, float(min_coverage))
+    options = _Options(levels, loss, robust, float(robust_scale), max_steps, float(min_coverage),
+                       bool(prefilter))
     return _refine_jit(t.astype(dtype), img.astype(dtype), c.astype(dtype), m, solver,
                        coarse_solver, options)
