@@ -90,10 +90,30 @@ def widened_call(fn, *arrays: Array):
     ulps to cancellation in float32: computed in float64 and rounded once, the result is the
     float32 rounding of the exact answer, at almost no cost. Outputs of the input's float dtype
     come back in it; other outputs (bool flags) are returned as they are.
+
+    Derivatives are those of `fn` evaluated in float32 (accurate to float32 rounding, which is
+    all a float32 gradient can hold): autodiff transforms such as the transpose of a `lax.scan`
+    body run after the float64 context has closed, where float64 values would clash with the
+    canonicalised float32 ones, so no float64 value may reach a tangent or cotangent.
     """
     dtype = arrays[0].dtype
     if dtype != jnp.float32 or jax.default_backend() not in ("cpu", "gpu", "cuda", "rocm"):
         return fn(*arrays)
-    with jax.enable_x64(True):
-        out = fn(*(a.astype(jnp.float64) for a in arrays))
-        return jax.tree.map(lambda o: o.astype(dtype) if o.dtype == jnp.float64 else o, out)
+
+    @jax.custom_jvp
+    def precise(*xs):
+        with jax.enable_x64(True):
+            out = fn(*(x.astype(jnp.float64) for x in xs))
+            return jax.tree.map(lambda o: o.astype(dtype) if o.dtype == jnp.float64 else o, out)
+
+    @precise.defjvp
+    def precise_jvp(primals, tangents):
+        out = precise(*primals)
+        tangents_out = jax.jvp(fn, primals, tangents)[1]
+        # a float constant inside `fn` can promote a tangent under x64; the rule must match `out`
+        return out, jax.tree.map(
+            lambda t, o: t.astype(o.dtype) if jnp.issubdtype(o.dtype, jnp.floating) else t,
+            tangents_out, out,
+        )
+
+    return precise(*arrays)

@@ -190,7 +190,7 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
     )
     h = _unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
     h = _matmul(dst_inverse, _matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
-    return _finish(h, diagnosis.any()), diagnosis
+    return _finish(h, diagnosis.any(), eps), diagnosis
 
 
 def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:

@@ -56,9 +56,10 @@ __all__ = [
     "transform_points",
 ]
 
-# Relative to the squared size of the quad, the doubled triangle area below which three corners are
-# taken as collinear, in units of the compute dtype's machine epsilon.
-_COLLINEAR_EPS_FACTOR = 64.0
+# What counts as zero at the precision of the input, in units of its dtype's machine epsilon: a
+# doubled triangle area relative to the quad's squared size (three corners collinear), and H[2, 2]
+# relative to the largest entry of H (a homography that sends the origin to infinity).
+_ZERO_EPS_FACTOR = 64.0
 
 # Corners 1, 2, 3 of the unit square, relative to corner 0: they stand in for a degenerate quad, so
 # that the arithmetic downstream (and its gradient) stays finite.
@@ -182,7 +183,7 @@ class _Conditioned:
         corners = [(relative[..., k, 0], relative[..., k, 1]) for k in range(3)]
         size2 = _sum(x * x + y * y for x, y in corners)
         # NaN and Inf make every comparison False, so `ok` needs no separate isfinite pass.
-        threshold = _COLLINEAR_EPS_FACTOR * eps * size2
+        threshold = _ZERO_EPS_FACTOR * eps * size2
         self.areas = _doubled_areas(*corners)
         ok = functools.reduce(jnp.logical_and, [jnp.abs(a) > threshold for a in self.areas])
         if quad.dtype == jnp.float64:
@@ -329,9 +330,11 @@ def _denormalise(m: Mat3, src, dst) -> Mat3:
     return m  # type: ignore[return-value]
 
 
-def _finish(m: Mat3, degenerate: Array) -> Array:
+def _finish(m: Mat3, degenerate: Array, eps: float) -> Array:
     """Stack `m` and scale it so that `H[2, 2] = 1`, or so that the largest entry is 1 where
-    `H[2, 2]` is (nearly) 0; the zero matrix where `degenerate`.
+    `|H[2, 2]| <= 64·eps·max|H|` (zero at the precision of the input, whose dtype's machine
+    epsilon is `eps`: dividing by rounding noise would give a valid but absurdly scaled matrix);
+    the zero matrix where `degenerate`.
 
     On the stacked `(..., 3, 3)` array, not entry by entry: XLA then materialises the nine entries
     once, in one pass, for the max, the divisor and the product to read (entry by entry, every
@@ -340,10 +343,9 @@ def _finish(m: Mat3, degenerate: Array) -> Array:
     h = _stack(m)
     h22 = h[..., 2, 2]
     largest = jnp.max(jnp.abs(h), axis=(-2, -1))
-    finfo = jnp.finfo(h.dtype)
-    usable = jnp.abs(h22) > finfo.eps * largest
+    usable = jnp.abs(h22) > _ZERO_EPS_FACTOR * eps * largest
     # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
-    divisor = jnp.where(usable, h22, jnp.where(largest > finfo.tiny, largest, 1.0))
+    divisor = jnp.where(usable, h22, jnp.where(largest > jnp.finfo(h.dtype).tiny, largest, 1.0))
     # a degenerate quad's stand-in matrix is finite, so a zero scale zeroes it, gradient included
     scale = jnp.where(degenerate, 0.0, 1.0 / divisor)
     return h * scale[..., None, None]
@@ -367,7 +369,8 @@ def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
 
     def synthesise(q):
         cond = _Conditioned(q, eps)
-        return _finish(_denormalise(_unit_square_to_quad(cond.points), None, cond), cond.degenerate)
+        h = _denormalise(_unit_square_to_quad(cond.points), None, cond)
+        return _finish(h, cond.degenerate, eps)
 
     return widened_call(synthesise, q).astype(out_dtype)
 
@@ -387,7 +390,7 @@ def quad_to_square(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
     def synthesise(q):
         cond = _Conditioned(q, eps)
         m = _adj(_unit_square_to_quad(cond.points))
-        return _finish(_denormalise(m, cond, None), cond.degenerate)
+        return _finish(_denormalise(m, cond, None), cond.degenerate, eps)
 
     return widened_call(synthesise, q).astype(out_dtype)
 
@@ -450,7 +453,7 @@ def quad_to_quad(
             m = _matmul(_unit_square_to_quad(cd.points), _adj(_unit_square_to_quad(cs.points)))
         else:
             m = _linear_solve_normalised(cs.points, cd.points)
-        return _finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate)
+        return _finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps)
 
     return widened_call(synthesise, s, d).astype(out_dtype)
 
