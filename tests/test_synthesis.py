@@ -7,6 +7,7 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -317,6 +318,33 @@ class TestTransformations:
         g = jax.jit(jax.vmap(grad))(self.src, self.dst)
         assert g[0].shape == (3, 4, 2) and bool(jnp.all(jnp.isfinite(g[0])))
         np.testing.assert_allclose(g[1][0], grad(self.src[0], self.dst[0])[1], rtol=1e-12)
+
+    def test_float32_gradients_with_x64_off_under_scan_and_forward_jacobians(self):
+        # float32 is synthesised in float64 inside a local x64 context; the transpose of a scan
+        # body and optimistix's replayed linearisation run after that context has closed
+        s = jnp.asarray(self.src, jnp.float32)
+        d = jnp.asarray(self.dst, jnp.float32)
+        with jax.enable_x64(False):
+            def scanned(d):
+                return jax.lax.scan(lambda c, q: (c + pj.quad_to_quad(s[0], q)[0, 2], None),
+                                    0.0, d)[0]
+
+            g_scan = jax.jit(jax.grad(scanned))(d)
+            g_map = jax.grad(lambda d: jax.lax.map(lambda q: pj.quad_to_quad(s[0], q), d)
+                             [:, 0, 2].sum())(d)
+            assert g_scan.dtype == jnp.float32
+            np.testing.assert_allclose(g_scan, g_map, rtol=1e-5, atol=1e-7)
+            # a corner fit whose Jacobian optimistix builds in forward mode
+            pts = jnp.concatenate([s[0], 0.5 * (s[0, :2] + s[0, 2:])])
+            target = pj.transform_points(pj.quad_to_quad(s[0], d[0]), pts)
+
+            def residual(corners, _):
+                return pj.transform_points(pj.quad_to_quad(s[0], corners), pts) - target
+
+            sol = optx.least_squares(residual, optx.LevenbergMarquardt(1e-6, 1e-6),
+                                     d[0] + 1.0, max_steps=100, throw=False)
+            assert sol.result == optx.RESULTS.successful
+            np.testing.assert_allclose(sol.value, d[0], atol=1e-3)
 
     @pytest.mark.parametrize(
         "name", ["square_to_quad", "quad_to_square", "closed_form", "linear_solve"]
