@@ -24,12 +24,12 @@ from __future__ import annotations
 import equinox as eqx
 import jax.numpy as jnp
 from jax import Array
-from jaxtyping import Float
 
 from .losses import photometric_residuals
 from .pyramid import from_level, to_level
 from .sampling import sample
-from .synthesis import transform_points
+from .synthesis import quad_to_quad, transform_points
+from .warp import template_corners
 
 # Width, in level pixels, of the ramp over which a sample's weight falls from 1 to 0 as it
 # approaches the border of the image (the line through the outermost pixel centres).
@@ -40,42 +40,6 @@ def _ramp(distance: Array) -> Array:
     """Smoothstep from 0 (at or beyond the border) to 1 (`_BORDER_RAMP` inside): C¹."""
     s = jnp.clip(distance / _BORDER_RAMP, 0.0, 1.0)
     return s * s * (3.0 - 2.0 * s)
-
-
-def corners_homography(corners: Float[Array, "4 2"], height: int, width: int) -> Array:
-    """The homography from an `(height, width)` template's pixels to `corners`, `(3, 3)`.
-
-    `square_to_quad(corners) · diag(1/(w-1), 1/(h-1), 1)` by the paper's §4.1 closed form, with
-    `H[2, 2] = 1`. Written here rather than calling `synthesis.square_to_quad` because that one
-    widens float32 to float64 inside a `jax.enable_x64` block, which the linear function of a
-    `jax.linearize` (what optimistix builds every step) cannot replay with x64 disabled. The
-    corners are centred first, which is what keeps float32 accurate. Where the corners are
-    degenerate (`den = 0`) the result is finite and meaningless: callers weigh those samples by
-    `transform_points`' validity, and a solver never accepts such a step.
-    """
-    centre = jnp.mean(corners, axis=0)
-    q = corners - centre
-    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = (tuple(q[k]) for k in range(4))
-    b1, b2, b3, b4, b5 = x1 - x0, x2 - x0, x3 - x0, x1 - x2, x3 - x2
-    c1, c2, c3, c4, c5 = y1 - y0, y2 - y0, y3 - y0, y1 - y2, y3 - y2
-    d1, d2 = b2 - b1 - b3, c2 - c1 - c3
-    den = b4 * c5 - b5 * c4
-    ok = jnp.abs(den) > jnp.finfo(q.dtype).tiny
-    inv = 1.0 / jnp.where(ok, den, 1.0)  # double where: finite value and gradient at den = 0
-    a13, a23 = (c5 * d1 - b5 * d2) * inv, (b4 * d2 - c4 * d1) * inv
-    sx, sy = 1.0 / max(width - 1, 1), 1.0 / max(height - 1, 1)
-    cx, cy = centre[0], centre[1]
-    # rows of T(centre) · square_to_quad(q) · diag(sx, sy, 1)
-    row0 = ((b1 + a13 * x1 + cx * a13) * sx, (b3 + a23 * x3 + cx * a23) * sy, x0 + cx)
-    row1 = ((c1 + a13 * y1 + cy * a13) * sx, (c3 + a23 * y3 + cy * a23) * sy, y0 + cy)
-    row2 = (a13 * sx, a23 * sy, jnp.ones_like(a13))
-    return jnp.stack([jnp.stack(row0), jnp.stack(row1), jnp.stack(row2)])
-
-
-def template_corners(height: int, width: int, dtype) -> Array:
-    """The corners of an `(height, width)` template: pixel centres TL, TR, BR, BL."""
-    w, h = width - 1, height - 1
-    return jnp.array([[0, 0], [w, 0], [w, h], [0, h]], dtype)
 
 
 class LevelData(eqx.Module):
@@ -113,7 +77,8 @@ class LevelResidual(eqx.Module):
         so the Jacobian's scale, and the solver's tolerances on `y`, are those of the level.
         """
         corners = from_level(y, self.level)
-        homography = corners_homography(corners, self.height, self.width)
+        homography = quad_to_quad(template_corners((self.height, self.width), corners.dtype),
+                                  corners)
         points, finite = transform_points(homography, data.grid, return_valid=True)
         points = to_level(points, self.level)
         x, y = points[:, 0], points[:, 1]

@@ -28,7 +28,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._checks import as_points, check_choice, compute_dtype
-from ._residuals import LevelData, LevelResidual, corners_homography
+from ._residuals import LevelData, LevelResidual
 from .losses import LOSSES, ROBUST
 from .pyramid import (
     MIN_LEVEL_SIZE,
@@ -39,6 +39,8 @@ from .pyramid import (
     pyr_down,
     to_level,
 )
+from .synthesis import quad_to_quad
+from .warp import template_corners
 
 __all__ = ["RefineResult", "default_solver", "refine_corners"]
 
@@ -198,7 +200,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     refined = jnp.where(accepted, y, corners)
     return RefineResult(
         corners=refined,
-        homography=corners_homography(refined, height, width),
+        homography=quad_to_quad(template_corners((height, width), refined.dtype), refined),
         loss=jnp.where(accepted, loss, initial_loss),
         initial_loss=initial_loss,
         success=accepted & level_success[-1],

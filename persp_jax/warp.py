@@ -138,7 +138,9 @@ def _warp(img, h, front, out_shape, channels_axis, mode, padding, fill_value, re
     batch = broadcast_batch("image", image_batch, "H", h_batch)
     compute, _ = sampling_dtypes(img.dtype, h.dtype)
     h = h.astype(compute)
-    front = jnp.broadcast_to(front.astype(compute), h_batch + (2,))
+    # not broadcast to the batch: size-1 axes go to vmap unbatched, and under explicit sharding
+    # a broadcast constant would be an unsharded batch axis beside the sharded ones
+    front = front.astype(compute)
 
     def one(image, hom, fr):
         u, v = _backproject(hom, fr, out_shape, compute)
@@ -147,7 +149,7 @@ def _warp(img, h, front, out_shape, channels_axis, mode, padding, fill_value, re
     n = len(batch)
     img = img.reshape((1,) * (n - len(image_batch)) + img.shape)
     h = h.reshape((1,) * (n - len(h_batch)) + h.shape)
-    front = front.reshape((1,) * (n - len(h_batch)) + front.shape)
+    front = front.reshape((1,) * (n - (front.ndim - 1)) + front.shape)
     out, valid = _broadcast_vmap(one, batch, img, h, front)
     return (out, valid) if return_mask else out
 

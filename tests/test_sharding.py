@@ -32,6 +32,7 @@ WORKING = [
     "quad_to_quad/Auto",
     "homography_from_points/Explicit",
     "homography_from_points/Auto",
+    "warp_perspective/Explicit",
     "warp_perspective/Auto",
     "warp_perspective_vmap/Explicit",
     "warp_perspective_vmap/Auto",
@@ -40,10 +41,6 @@ WORKING = [
 ]
 
 KNOWN_BROKEN = {
-    # warp.py `_warp` broadcasts the constant `front` point to the batch of H with
-    # jnp.broadcast_to: under Explicit axes that batch axis is unsharded, and the vmap in
-    # `_broadcast_vmap` refuses inputs whose mapped axes are sharded differently ("batch" vs None).
-    "warp_perspective/Explicit": "warp.py: broadcast `front` is not sharded like the batch",
     # optimistix 0.1.0 / lineax 0.1.1 compare operator structures that, under Explicit axes, carry
     # shardings that differ ("Incompatible linear operator structures"; cf. lineax#185). Use
     # jax.sharding.auto_axes around the vmapped refinement (the +auto_axes case).
