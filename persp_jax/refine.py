@@ -66,10 +66,11 @@ class RefineResult(eqx.Module):
     - `homography`: `(3, 3)`, template pixels -> image pixels, for `corners`.
     - `loss`: the level-0 loss at `corners`; `initial_loss`: at the initial corners. Never
       `loss > initial_loss`.
-    - `success`: the finest level's solve succeeded, the result is finite, not worse than the
+    - `success`: a solve at the finest level succeeded, the result is finite, not worse than the
       start, and at least `min_coverage` of the template lies inside the image.
-    - `num_steps`: `(levels,)` solver steps per level, coarsest level first.
-    - `level_success`: `(levels,)` whether each level's solve reported success.
+    - `num_steps`: solver steps per solve, coarsest level first: `(levels,)`, or `(levels + 1,)`
+      with `prefilter`, whose last solve is on the unfiltered finest level.
+    - `level_success`: whether each of those solves reported success, same shape.
     - `coverage`: the fraction of the (masked) template inside the image at `corners`.
     """
 
@@ -149,6 +150,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
             ) -> RefineResult:
     dtype = corners.dtype
     height, width, channels = template.shape
+    raw_template, raw_image, raw_mask = template, image, mask
     if options.prefilter:
         # as ECC's gaussFiltSize: a light blur of the finest level smooths the kinks that the
         # bilinear interpolant of a noisy image puts into the loss
@@ -164,24 +166,26 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     masks = [m if level == 0 and not options.prefilter
              else m * jnp.asarray(_border_weight(m.shape), m.dtype)
              for level, m in enumerate(masks)]
+    stages = [(level, templates[level], images[level], masks[level])
+              for level in reversed(range(options.levels))]
+    if options.prefilter:
+        # Blurring does not commute with a warp that is not a translation, so the blurred
+        # optimum sits a little (~0.05 px) off the true one: a last solve on the unfiltered
+        # finest level, started right beside its optimum, removes that bias.
+        stages.append((0, raw_template, raw_image, raw_mask))
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
-    def level_problem(level):
-        t = templates[level]
+    y = corners
+    num_steps, level_success = [], []
+    for level, t, img, m in stages:
         residual = LevelResidual(level, height, width, options.loss, options.robust,
                                  options.robust_scale)
         data = LevelData(
             template=t.reshape(-1, channels),
-            mask=masks[level].reshape(-1),
+            mask=m.reshape(-1),
             grid=_level_grid(t.shape[0], t.shape[1], level, dtype),
-            image=images[level],
+            image=img,
         )
-        return residual, data
-
-    y = corners
-    num_steps, level_success = [], []
-    for level in reversed(range(options.levels)):
-        residual, data = level_problem(level)
         level_solver = solver if level == 0 or coarse_solver is None else coarse_solver
         sol = optx.least_squares(residual, level_solver, to_level(y, level), args=data,
                                  max_steps=options.max_steps, throw=False, adjoint=adjoint)
@@ -191,7 +195,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         num_steps.append(sol.stats["num_steps"])
         level_success.append((sol.result == optx.RESULTS.successful) & finite)
 
-    # residual and data of level 0 are the last ones built; both corner sets in one warp
+    # residual and data of the unfiltered finest level are the last ones built; both corner
+    # sets in one warp
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         jnp.stack([corners, y]), data)
     initial_loss, loss = losses[0], losses[1]
@@ -203,7 +208,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         homography=quad_to_quad(template_corners((height, width), refined.dtype), refined),
         loss=jnp.where(accepted, loss, initial_loss),
         initial_loss=initial_loss,
-        success=accepted & level_success[-1],
+        # at the finest level: the blurred solve, or the unfiltered one after it
+        success=accepted & jnp.any(jnp.stack(level_success[options.levels - 1:])),
         num_steps=jnp.stack(num_steps),
         level_success=jnp.stack(level_success),
         coverage=jnp.where(accepted, coverages[1], coverages[0]),
@@ -264,8 +270,9 @@ def refine_corners(
       calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
     - `prefilter`: blur the finest level too (the pyramid's 5-tap binomial kernel, as ECC's
       `gaussFiltSize=5`), which keeps noisy images from stalling the solver; its outer template
-      pixels are then down-weighted as at the coarse levels. Clean, exact crops converge to the
-      same corners either way.
+      pixels are then down-weighted as at the coarse levels. A blur does not commute with a
+      perspective warp, so the blurred optimum is slightly biased; a last solve on the
+      unfiltered finest level, started from it, removes the bias.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 

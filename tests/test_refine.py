@@ -46,7 +46,8 @@ def test_converges_float32(float32_results):
         assert bool(r.success)
         assert r.corners.dtype == jnp.float32
         assert float(r.loss) <= float(r.initial_loss)
-        assert r.num_steps.shape == (2,) and np.all(np.asarray(r.num_steps) >= 1)
+        # 2 levels, then the unfiltered finest level (prefilter)
+        assert r.num_steps.shape == (3,) and np.all(np.asarray(r.num_steps) >= 1)
         assert float(r.coverage) == pytest.approx(1.0)
 
 
@@ -90,13 +91,26 @@ def test_occlusion_with_robust_loss():
     assert corner_error(robust.corners) < corner_error(ssd.corners)
 
 
+def test_perspective_template_is_found_without_bias():
+    # a template rectified from a perspective quad: the pre-blur alone would leave ~0.05 px of
+    # bias here, since a blur does not commute with a warp that is not a translation
+    from persp_jax import rectify
+
+    quad = TRUE + np.array([[3.0, 2.0], [-2.0, 4.0], [4.0, -3.0], [-3.0, -2.0]], np.float32)
+    template = rectify(IMAGE, quad, (S, S))
+    start = quad + np.random.default_rng(5).normal(0.0, 2.0, (4, 2)).astype(np.float32)
+    r = refine_corners(template, IMAGE, start)
+    assert bool(r.success)
+    assert corner_error(r.corners, quad) < 0.02
+
+
 def test_vmap_equals_loop_with_per_element_flags(float32_results):
     c0 = starts(3, 3.0)
     c0 = np.concatenate([c0, TRUE[None] + 1000.0])  # the last one lies outside the image
     n = len(c0)
     batched = jax.vmap(refine_corners)(np.broadcast_to(TEMPLATE, (n, S, S)),
                                        np.broadcast_to(IMAGE, (n,) + IMAGE.shape), c0)
-    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 2)
+    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 3)
     np.testing.assert_array_equal(np.asarray(batched.success), [True, True, True, False])
     for k, r in enumerate(float32_results):
         np.testing.assert_allclose(np.asarray(batched.corners[k]), np.asarray(r.corners),
