@@ -84,3 +84,20 @@ def test_bad_choice():
         photometric_residuals(T, V, ONES, ONES, loss="l1")
     with pytest.raises(ValueError, match="robust"):
         photometric_residuals(T, V, ONES, ONES, robust="tukey")
+
+
+@pytest.mark.parametrize("kind,robust", [("ssd", None), ("zncc", None), ("ssd", "charbonnier"),
+                                         ("ssd", "huber")])
+def test_gradients_check_grads(kind, robust):
+    from jax.test_util import check_grads
+
+    n = 40
+    t, v = np.asarray(T[:n], np.float64), np.asarray(V[:n], np.float64)
+    valid = np.linspace(0.2, 1.0, n)
+
+    def f(v, valid):
+        return photometric_residuals(t, v, jnp.ones(n), valid, loss=kind, robust=robust,
+                                     robust_scale=0.5)
+
+    # a small step: the robust kernels bend sharply at the scale, which a 1e-4 step straddles
+    check_grads(f, (v, valid), order=1, modes=("fwd", "rev"), eps=1e-6)

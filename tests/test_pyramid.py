@@ -58,3 +58,11 @@ def test_errors():
         gaussian_pyramid(np.zeros((8, 8)), 0)
     with pytest.raises(ValueError, match="image"):
         pyr_down(np.zeros((2, 8, 8, 1)))
+
+
+def test_gradients_check_grads():
+    from jax.test_util import check_grads
+
+    image = np.random.default_rng(3).random((9, 11, 2))
+    check_grads(pyr_down, (image,), order=2, modes=("fwd", "rev"))
+    check_grads(lambda im: gaussian_pyramid(im, 2)[-1], (image,), order=1, modes=("fwd", "rev"))
