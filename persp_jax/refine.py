@@ -69,7 +69,7 @@ class RefineResult(eqx.Module):
     - `success`: a solve at the finest level succeeded, the result is finite, not worse than the
       start, and at least `min_coverage` of the template lies inside the image.
     - `num_steps`: solver steps per solve, coarsest level first: `(levels,)`, or `(levels + 1,)`
-      with `prefilter`, whose last solve is on the unfiltered finest level.
+      with `prefilter` and `polish`, whose last solve is on the unfiltered finest level.
     - `level_success`: whether each of those solves reported success, same shape.
     - `coverage`: the fraction of the (masked) template inside the image at `corners`.
     """
@@ -128,6 +128,7 @@ class _Options(eqx.Module):
     max_steps: int = eqx.field(static=True)
     min_coverage: float = eqx.field(static=True)
     prefilter: bool = eqx.field(static=True)
+    polish: bool = eqx.field(static=True)
 
 
 def _level_grid(height: int, width: int, level: int, dtype) -> Array:
@@ -168,7 +169,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
              for level, m in enumerate(masks)]
     stages = [(level, templates[level], images[level], masks[level])
               for level in reversed(range(options.levels))]
-    if options.prefilter:
+    if options.prefilter and options.polish:
         # Blurring does not commute with a warp that is not a translation, so the blurred
         # optimum sits a little (~0.05 px) off the true one: a last solve on the unfiltered
         # finest level, started right beside its optimum, removes that bias.
@@ -245,6 +246,7 @@ def refine_corners(
     max_steps: int = _DEFAULT_MAX_STEPS,
     min_coverage: float = 0.25,
     prefilter: bool = True,
+    polish: bool = True,
 ) -> RefineResult:
     """Refine where a template's corners lie in an image, against a photometric loss.
 
@@ -271,8 +273,10 @@ def refine_corners(
     - `prefilter`: blur the finest level too (the pyramid's 5-tap binomial kernel, as ECC's
       `gaussFiltSize=5`), which keeps noisy images from stalling the solver; its outer template
       pixels are then down-weighted as at the coarse levels. A blur does not commute with a
-      perspective warp, so the blurred optimum is slightly biased; a last solve on the
-      unfiltered finest level, started from it, removes the bias.
+      perspective warp, so the blurred optimum is slightly biased (0.05–0.6 px seen).
+    - `polish`: with `prefilter`, a last solve on the unfiltered finest level, started from the
+      blurred optimum, removes that bias. On noisy images it fits the noise instead (median
+      0.46–0.51 px against 0.13 px without it, `bench/RESULTS.md`): pass `polish=False` there.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
@@ -340,6 +344,6 @@ def refine_corners(
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
     options = _Options(levels, loss, robust, float(robust_scale), max_steps, float(min_coverage),
-                       bool(prefilter))
+                       bool(prefilter), bool(polish))
     return _refine_jit(t.astype(dtype), img.astype(dtype), c.astype(dtype), m, solver,
                        coarse_solver, options)

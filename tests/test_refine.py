@@ -104,6 +104,12 @@ def test_perspective_template_is_found_without_bias():
     assert corner_error(r.corners, quad) < 0.02
 
 
+def test_without_polish_the_blurred_solve_is_last():
+    r = refine_corners(TEMPLATE, IMAGE, starts(1, 3.0)[0], polish=False)
+    assert r.num_steps.shape == (2,) and bool(r.success)
+    assert corner_error(r.corners) < 0.1
+
+
 def test_vmap_equals_loop_with_per_element_flags(float32_results):
     c0 = starts(3, 3.0)
     c0 = np.concatenate([c0, TRUE[None] + 1000.0])  # the last one lies outside the image
