@@ -86,10 +86,19 @@ def timings(batches, quick: bool) -> None:
             t_cv = float("nan")  # a Python loop of 65536+ calls says nothing new
         print(f"{batch:>8} {t_ours:>9.4f} {t_kornia:>10.4f} {t_cv:>10.4f} {t_solve:>9.4f}"
               f" {t_kornia / t_ours:>12.1f} {t_cv / t_ours:>12.1f} {t_solve / t_ours:>11.1f}")
+        if batch == 1:
+            # what any jitted call costs here: the ceiling on a speed-up at B = 1
+            t_floor = median_ms(jax.jit(lambda a, b: a + b), s_j, d_j, repeats=repeats)
+            floor_line = (f"JAX per-call floor (a jitted `src + dst` at B = 1): {t_floor:.4f} ms;"
+                          f" kornia/floor {t_kornia / t_floor:.1f}x")
+    print(floor_line)
 
 
 def exact_homography(src, dst):
-    """float64 solve of system (13) on corners centred and scaled to unit size (Hartley)."""
+    """The paper's §3 system (13) in float64 numpy, for `(n, 4, 2)` quads: rows
+    `X = [u, v, 1, 0, 0, 0, -u x, -v x]·a`, `Y = [0, 0, 0, u, v, 1, -u y, -v y]·a` for
+    `a = [a11, a21, a31, a12, a22, a32, a13, a23]`, solved on corners centred and scaled to unit
+    size (Hartley), then mapped back and scaled so `H[2, 2] = 1`. The tests' reference too."""
     def normalise(p):
         centre = p.mean(-2)
         scale = np.abs(p - centre[:, None]).max((-2, -1))

@@ -12,40 +12,13 @@ import torch
 from test_synthesis import homogeneous, random_quads
 
 import persp_jax as pj
+from bench.synthesis import exact_homography as solve_system_13
 
 quad_to_quad = jax.jit(pj.quad_to_quad)
 
 # (size, offset) in px: small and large quads, at the origin and far from it
 SHAPES = [(1.0, 0.0), (1.0, 1e3), (20.0, 0.0), (20.0, 1e4), (300.0, 50.0), (300.0, 5e3),
           (4000.0, 0.0), (4000.0, 1e4)]
-
-
-def solve_system_13(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """The paper's §3 system (13) in float64 numpy, for `(n, 4, 2)` quads: rows
-    `X = [u, v, 1, 0, 0, 0, -u x, -v x]·a`, `Y = [0, 0, 0, u, v, 1, -u y, -v y]·a` for
-    `a = [a11, a21, a31, a12, a22, a32, a13, a23]`, solved on corners centred and scaled to unit
-    size (Hartley), then mapped back and scaled so `H[2, 2] = 1`."""
-    def normalise(p):
-        centre = p.mean(-2)
-        scale = np.abs(p - centre[:, None]).max((-2, -1))
-        n = np.zeros((len(p), 3, 3))
-        n[:, 0, 0] = n[:, 1, 1] = 1 / scale
-        n[:, :2, 2] = -centre / scale[:, None]
-        n[:, 2, 2] = 1
-        return (p - centre[:, None]) / scale[:, None, None], n
-
-    (uv, n_src), (xy, n_dst) = normalise(src), normalise(dst)
-    system, rhs = np.zeros((len(src), 8, 8)), np.zeros((len(src), 8))
-    for k in range(4):
-        u, v, x, y = uv[:, k, 0], uv[:, k, 1], xy[:, k, 0], xy[:, k, 1]
-        one, zero = np.ones_like(u), np.zeros_like(u)
-        system[:, k] = np.stack([u, v, one, zero, zero, zero, -u * x, -v * x], -1)
-        system[:, 4 + k] = np.stack([zero, zero, zero, u, v, one, -u * y, -v * y], -1)
-        rhs[:, k], rhs[:, 4 + k] = x, y
-    a = np.linalg.solve(system, rhs[..., None])[..., 0]
-    t = np.stack([a[:, 0:3], a[:, 3:6], np.concatenate([a[:, 6:8], np.ones((len(a), 1))], -1)], 1)
-    h = np.linalg.inv(n_dst) @ t @ n_src
-    return h / h[:, 2:, 2:]
 
 
 def reprojection_error(h, src, dst):
