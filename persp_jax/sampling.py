@@ -16,18 +16,25 @@ Derivatives come from a `jax.custom_jvp` rule rather than from autodiff through 
 The taps are `floor(x) + k`: at integer positions the derivative is the one-sided difference
 towards `+x`, never zero as it would be with `ceil(x)` for the upper tap.
 
-Implementation: the image is padded once (zeros, edge or reflection, 1-4 pixels by mode) and the
-coordinates clipped (or reflected) into the band the padding covers, so every tap is in bounds and
-the 2×2 (bilinear) or 4×4 (bicubic) taps of a point are read as a few contiguous runs by
-`lax.gather`, with no per-tap masks. `"fill"` is the `"zeros"` result plus the fill value times
-the analytic weight that fell outside. Cost: about one pass over the output per channel plus one
-copy of the image.
+Implementation: no padded copy of the image. Along each axis a point has K taps (K = 1, 2, 4 for
+nearest, bilinear, bicubic), each a pixel index inside the image and a weight:
+
+- `"zeros"` and `"fill"` (every mode) and `"border"` (nearest, bilinear): a window of K
+  consecutive pixels clipped into the image, pixel `p` weighted by the kernel at `x - p`, which
+  vanishes at the window's pixels that are not taps, while the taps left out are outside the image
+  (for `"border"` the coordinate is clipped to the pixel centres first);
+- `"reflection"` and bicubic `"border"`: the taps `floor(x) + k` one by one, each index
+  reflected or clamped into the image.
+
+The K × K taps of a point are then K² gathers of one pixel's C values from the flat image, with
+no per-tap masks. `"fill"` is the `"zeros"` result plus the fill value times the weight that fell
+outside. Cost: one pass over the output, reading K² pixels per point; the image is not copied.
 """
 
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -68,22 +75,20 @@ def sampling_dtypes(image_dtype, *coordinate_dtypes) -> tuple[np.dtype, np.dtype
 
 
 # ---------------------------------------------------------------------------------------------
-# Per-axis taps: indices into the image, weights, and weight derivatives, for one axis
+# Per-axis taps: pixel indices inside the image, weights, and weight derivatives, for one axis
 # ---------------------------------------------------------------------------------------------
 
 
-def _cubic_weights(t: Array) -> tuple[list[Array], list[Array]]:
-    """Weights of the taps at offsets -1, 0, 1, 2 for fractional part `t`, and their d/dt."""
+def _keys_near(s: Array) -> tuple[Array, Array]:
+    """The bicubic kernel and its derivative at distances `0 <= s <= 1`."""
     a = _CUBIC_A
+    return ((a + 2) * s - (a + 3)) * s * s + 1, (3 * (a + 2) * s - 2 * (a + 3)) * s
 
-    def near(s):  # |s| <= 1
-        return ((a + 2) * s - (a + 3)) * s * s + 1, (3 * (a + 2) * s - 2 * (a + 3)) * s
 
-    def far(s):  # 1 < |s| < 2
-        return ((a * s - 5 * a) * s + 8 * a) * s - 4 * a, (3 * a * s - 10 * a) * s + 8 * a
-
-    (w0, d0), (w1, d1), (w2, d2), (w3, d3) = far(t + 1), near(t), near(1 - t), far(2 - t)
-    return [w0, w1, w2, w3], [d0, d1, -d2, -d3]
+def _keys_far(s: Array) -> tuple[Array, Array]:
+    """The bicubic kernel and its derivative at distances `1 <= s <= 2`."""
+    a = _CUBIC_A
+    return ((a * s - 5 * a) * s + 8 * a) * s - 4 * a, (3 * a * s - 10 * a) * s + 8 * a
 
 
 # Per mode: the offsets of the taps from `floor(x)` (`round(x)` for nearest), and the band
@@ -93,83 +98,166 @@ _TAP_OFFSETS = {"nearest": (0,), "bilinear": (0, 1), "bicubic": (-1, 0, 1, 2)}
 _BAND = {"nearest": 1, "bilinear": 1, "bicubic": 2}
 
 
-def _pad_width(mode: str) -> int:
-    """Pixels of padding so that every tap of a coordinate inside the band is in the image."""
-    offsets = _TAP_OFFSETS[mode]
-    return _BAND[mode] + max(-offsets[0], offsets[-1])
+class _Taps(NamedTuple):
+    """The K taps of the points along one axis, K arrays each of the points' shape: the weights,
+    their derivatives w.r.t. the coordinate (from the right), and the pixels they weigh, all
+    inside the image: `start + j` for a window of consecutive pixels, else `index[j]`."""
+
+    weight: list[Array]
+    dweight: list[Array] | None
+    start: Array | None = None
+    index: list[Array] | None = None
 
 
-def _axis_weights(coord: Array, mode: str, derivative: bool):
-    """`(base, weights, dweights)` along one axis: taps at `base + _TAP_OFFSETS[mode]`."""
+def _to_index(f: Array, size: int) -> Array:
+    """The int32 value of the integral floats `f`, all within a few pixels of `[0, size - 1]`.
+
+    Read from the mantissa after adding 1.5·2^p (p = 23 in float32, 52 in float64): XLA:CPU's
+    float-to-int conversion saturates (compares and selects for NaN and overflow), which keeps the
+    sampling loop scalar; this is one add and one integer subtract (measured 10-20 % faster warps).
+    """
+    if f.dtype == jnp.float32 and size < 2**21:
+        int_type, magic = jnp.int32, 1.5 * 2.0**23
+    elif f.dtype == jnp.float64 and jax.config.jax_enable_x64:
+        int_type, magic = jnp.int64, 1.5 * 2.0**52
+    else:
+        return f.astype(jnp.int32)
+    bits = jax.lax.bitcast_convert_type(f + magic, int_type)
+    return (bits - jax.lax.bitcast_convert_type(jnp.asarray(magic, f.dtype), int_type)).astype(
+        jnp.int32)
+
+
+def _window_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
+    """Taps as a window of K consecutive pixels clipped into the image (zeros, fill, border).
+
+    Each pixel `p` of the window weighs `kernel(c - p)`: the kernel vanishes at the pixels that
+    are not taps of `c`, and the taps left out of the window are outside the image, where zeros
+    read 0. For `"border"` the coordinate is clipped to the pixel centres first, which for the
+    nearest and bilinear kernels is the same as clamping each tap (not for bicubic). An axis
+    shorter than K is zero-padded to K by `_interpolate`. Far coordinates are already clipped to
+    the band of `_BAND`.
+    """
+    k = len(_TAP_OFFSETS[mode])
+    if padding == "border":
+        # the right derivative of the clip: at the last centre the border value stays constant
+        moving = (c >= 0) & (c < size - 1)
+        c = jnp.clip(c, 0, size - 1)
+    base = jnp.round(c) if mode == "nearest" else jnp.floor(c)
+    start = jnp.clip(_to_index(base, size) + _TAP_OFFSETS[mode][0], 0, max(size, k) - k)
     if mode == "nearest":
         # round half to even, as torch's grid_sample (nearbyint)
-        base = jnp.round(coord)
-        return base, [jnp.ones_like(coord)], [jnp.zeros_like(coord)]
-    base = jnp.floor(coord)
-    t = coord - base
+        weight = [(start.astype(c.dtype) == base).astype(c.dtype)]
+        return _Taps(weight, [jnp.zeros_like(c)] if derivative else None, start)
+    distance = [c - start.astype(c.dtype) - j for j in range(k)]
     if mode == "bilinear":
-        one = jnp.ones_like(t)
-        return base, [1 - t, t], [-one, one]
-    weights, dweights = _cubic_weights(t)
-    return base, weights, (dweights if derivative else None)
-
-
-def _interpolate(padded: Array, x: Array, y: Array, mode: str, derivative: bool):
-    """Value (and d/dx, d/dy if `derivative`) of the interpolant of `padded` (Hp, Wp, C) at (x, y).
-
-    Coordinates are in the padded image's frame and every tap is promised to lie inside it (the
-    caller clipped or reflected them). The `K × K` taps of a point are `K` runs of `K·C`
-    contiguous values of the image. Shapes: x, y `S`; results `S + (C,)`.
-    """
-    _, wp, channels = padded.shape
-    offsets = _TAP_OFFSETS[mode]
-    k = len(offsets)
-    bx, wx, dwx = _axis_weights(x, mode, derivative)
-    by, wy, dwy = _axis_weights(y, mode, derivative)
-    top = by.astype(jnp.int32) + offsets[0]
-    left = (bx.astype(jnp.int32) + offsets[0]) * channels
-    row_length = k * channels
-    # Measured on XLA:CPU (512², 3 channels): the bilinear value alone is fastest as one 2 × 2C
-    # window gathered from the 2-D view; bicubic (5x faster) and the value-with-derivatives pass
-    # (1.2-2x) are fastest as K separate runs of K·C values gathered from the flat 1-D view.
-    if k == 2 and not derivative:
-        dims = jax.lax.GatherDimensionNumbers(
-            offset_dims=(x.ndim, x.ndim + 1), collapsed_slice_dims=(), start_index_map=(0, 1)
-        )
-        window = jax.lax.gather(
-            padded.reshape(padded.shape[0], wp * channels), jnp.stack([top, left], axis=-1), dims,
-            slice_sizes=(k, row_length), mode="promise_in_bounds",
-        ).reshape(x.shape + (k, k, channels))
-        tap_rows = [window[..., r, :, :] for r in range(k)]
+        weight = [jnp.maximum(1 - jnp.abs(d), 0) for d in distance]
+        dweight = [jnp.where(d >= 0, jnp.where(d < 1, -1.0, 0.0), jnp.where(d >= -1, 1.0, 0.0))
+                   .astype(c.dtype) for d in distance]
     else:
-        dims = jax.lax.GatherDimensionNumbers(
-            offset_dims=(x.ndim,), collapsed_slice_dims=(), start_index_map=(0,)
-        )
-        flat, start = padded.reshape(-1), top * (wp * channels) + left
-        tap_rows = [
-            jax.lax.gather(
-                flat, (start + r * wp * channels)[..., None], dims, slice_sizes=(row_length,),
-                mode="promise_in_bounds",
-            ).reshape(x.shape + (k, channels))
-            for r in range(k)
-        ]  # K arrays of shape S + (K, C)
-    rows = [_combine(wx, taps) for taps in tap_rows]  # each S + (C,)
-    value = _combine(wy, rows)
+        weight, dweight = [], []
+        for d in distance:
+            s = jnp.abs(d)
+            (wn, dn), (wf, df) = _keys_near(s), _keys_far(s)
+            weight.append(jnp.where(s < 1, wn, jnp.where(s < 2, wf, 0.0)))
+            dweight.append(jnp.sign(d) * jnp.where(s < 1, dn, jnp.where(s < 2, df, 0.0)))
+    if not derivative:
+        return _Taps(weight, None, start)
+    if padding == "border":
+        dweight = [jnp.where(moving, dw, 0.0) for dw in dweight]
+    return _Taps(weight, dweight, start)
+
+
+def _separate_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
+    """Taps `floor(c) + offset` (`round(c)` for nearest) one by one, each index clamped
+    (`"border"`) or reflected (`"reflection"`) into the image: per-tap padding rules that no
+    window of pixels expresses."""
+    offsets = _TAP_OFFSETS[mode]
+    if mode == "nearest":
+        # round half to even, as torch's grid_sample (nearbyint)
+        base = jnp.round(c)
+        weight, dweight = [jnp.ones_like(c)], [jnp.zeros_like(c)]
+    else:
+        base = jnp.floor(c)
+        t = c - base
+        if mode == "bilinear":
+            one = jnp.ones_like(t)
+            weight, dweight = [1 - t, t], [-one, one]
+        else:  # bicubic: taps at distances t + 1, t, 1 - t, 2 - t
+            (w0, d0), (w1, d1) = _keys_far(t + 1), _keys_near(t)
+            (w2, d2), (w3, d3) = _keys_near(1 - t), _keys_far(2 - t)
+            weight, dweight = [w0, w1, w2, w3], [d0, d1, -d2, -d3]
+    b = _to_index(base, size)
+    if padding == "border":
+        index = [jnp.clip(b + off, 0, size - 1) for off in offsets]
+    else:
+        index = [_reflect_index(b + off, size) for off in offsets]
+    return _Taps(weight, dweight if derivative else None, index=index)
+
+
+def _reflect_index(i: Array, size: int) -> Array:
+    """Reflect integer pixel indices about the first and last pixel: `-1 -> 1`, `size -> size-2`."""
+    if size == 1:
+        return jnp.zeros_like(i)
+    period = 2 * (size - 1)
+    m = jnp.mod(i, period)
+    return jnp.where(m > size - 1, period - m, m)
+
+
+def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
+    if padding == "reflection" or (padding == "border" and mode == "bicubic"):
+        return _separate_taps(c, size, mode, padding, derivative)
+    return _window_taps(c, size, mode, padding, derivative)
+
+
+def _pixels(flat: Array, index: Array, channels: int) -> Array:
+    """The `channels` values of the pixels at the flat offsets `index` (shape S): S + (C,)."""
+    dims = jax.lax.GatherDimensionNumbers(
+        offset_dims=(index.ndim,), collapsed_slice_dims=(), start_index_map=(0,)
+    )
+    return jax.lax.gather(flat, index[..., None], dims, slice_sizes=(channels,),
+                          mode="promise_in_bounds")
+
+
+def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, derivative: bool):
+    """Value (and d/dx, d/dy if `derivative`) of the interpolant of `image` (H, W, C) at (x, y).
+
+    `x`, `y` are finite and, except for `"reflection"` (reflected into the image), clipped to the
+    band of `_BAND`. The `K × K` taps of a point are `K²` gathers of the `C` values of one pixel
+    from the flat image (measured on XLA:CPU: faster than gathering runs of `K·C` values or a
+    whole window in one gather). Shapes: x, y `S`; results `S + (C,)`.
+    """
+    tx = _axis_taps(x, image.shape[1], mode, padding, derivative)
+    ty = _axis_taps(y, image.shape[0], mode, padding, derivative)
+    k = len(_TAP_OFFSETS[mode])
+    short = (max(k - image.shape[0], 0), max(k - image.shape[1], 0))
+    if any(short):  # a window needs K pixels along each axis: zeros beyond the image
+        image = jnp.pad(image, ((0, short[0]), (0, short[1]), (0, 0)))
+    _, width, channels = image.shape
+    if tx.start is not None:
+        # windows on both axes: one offset per point, then constants (measured 10 % faster than
+        # adding row and column offsets per tap)
+        first = (ty.start * width + tx.start) * channels
+        offsets = [[first + (r * width + j) * channels for j in range(k)] for r in range(k)]
+    else:
+        offsets = [[iy * (width * channels) + ix * channels for ix in tx.index]
+                   for iy in ty.index]
+    flat = image.reshape(-1)
+    tap_rows = [[_pixels(flat, o, channels) for o in row] for row in offsets]  # K × K, S + (C,)
+    rows = [_combine(tx.weight, taps) for taps in tap_rows]  # each S + (C,)
+    value = _combine(ty.weight, rows)
     if not derivative:
         return value, None, None
-    dvdx = _combine(wy, [_combine(dwx, taps) for taps in tap_rows])
-    dvdy = _combine(dwy, rows)
+    dvdx = _combine(ty.weight, [_combine(tx.dweight, taps) for taps in tap_rows])
+    dvdy = _combine(ty.dweight, rows)
     # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
     # materialising the gathered taps for three separate loops (measured 1.3x faster)
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
     return value, dvdx, dvdy
 
 
-def _combine(weights: list[Array], taps) -> Array:
-    """`Σ_k weights[k][..., None] · taps[k]`, for taps given as a list or along axis -2."""
-    terms = [w[..., None] * (taps[k] if isinstance(taps, list) else taps[..., k, :])
-             for k, w in enumerate(weights)]
-    return functools.reduce(jnp.add, terms)
+def _combine(weights: list[Array], taps: list[Array]) -> Array:
+    """`Σ_k weights[k][..., None] · taps[k]`."""
+    return functools.reduce(jnp.add, [w[..., None] * t for w, t in zip(weights, taps, strict=True)])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -177,20 +265,20 @@ def _combine(weights: list[Array], taps) -> Array:
 # ---------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3,))
-def _sample_core(padded: Array, x: Array, y: Array, mode: str) -> Array:
-    return _interpolate(padded, x, y, mode, derivative=False)[0]
+@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
+def _sample_core(image: Array, x: Array, y: Array, mode: str, padding: str) -> Array:
+    return _interpolate(image, x, y, mode, padding, derivative=False)[0]
 
 
 def _is_zero(t) -> bool:
     return isinstance(t, SymbolicZero)
 
 
-def _sample_core_jvp(mode, primals, tangents):
-    padded, x, y = primals
-    t_padded, t_x, t_y = tangents
+def _sample_core_jvp(mode, padding, primals, tangents):
+    image, x, y = primals
+    t_image, t_x, t_y = tangents
     wants_xy = mode != "nearest" and not (_is_zero(t_x) and _is_zero(t_y))
-    value, dvdx, dvdy = _interpolate(padded, x, y, mode, derivative=wants_xy)
+    value, dvdx, dvdy = _interpolate(image, x, y, mode, padding, derivative=wants_xy)
     t_out = jnp.zeros_like(value)
     if wants_xy:
         # channel by channel, not `dvdx * t_x[..., None]`: the transpose of that broadcast is a
@@ -198,9 +286,9 @@ def _sample_core_jvp(mode, primals, tangents):
         # the C plain adds that the transpose of this stack becomes
         terms = [_channel_products(d, t) for d, t in ((dvdx, t_x), (dvdy, t_y)) if not _is_zero(t)]
         t_out = t_out + functools.reduce(jnp.add, terms)
-    if not _is_zero(t_padded):
+    if not _is_zero(t_image):
         # linear in the image: JAX transposes this gather into a scatter-add
-        t_out = t_out + _interpolate(t_padded, x, y, mode, derivative=False)[0]
+        t_out = t_out + _interpolate(t_image, x, y, mode, padding, derivative=False)[0]
     return value, t_out
 
 
@@ -222,15 +310,6 @@ def _reflect_coordinate(c: Array, size: int) -> Array:
     period = 2 * (size - 1)
     m = jnp.mod(c, period)
     return jnp.where(m > size - 1, period - m, m)
-
-
-def _pad_image(img: Array, padding: str, width: int) -> Array:
-    if padding == "zeros":
-        return jnp.pad(img, ((width, width), (width, width), (0, 0)))
-    if padding == "border" or min(img.shape[:2]) == 1:
-        return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="edge")
-    # numpy's "reflect" (edge pixel not repeated) is the reflection about the pixel centres
-    return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="reflect")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -311,25 +390,24 @@ def sample(
 
     finite = jnp.isfinite(x) & jnp.isfinite(y)
     valid = finite & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
-    # double where: the non-finite coordinates are replaced before any arithmetic touches them
-    xs, ys = jnp.where(finite, x, 0.0), jnp.where(finite, y, 0.0)
+    band = _BAND[mode]
+    # double where: the non-finite coordinates are replaced before any arithmetic touches them;
+    # for zeros and fill by -band, where every tap weighs 0
+    nowhere = 0.0 if padding in ("border", "reflection") else -band
+    xs, ys = (jnp.where(jnp.isfinite(c), c, nowhere) for c in (x, y))
     if padding == "reflection":
         xs, ys = _reflect_coordinate(xs, width), _reflect_coordinate(ys, height)
     else:
-        band = _BAND[mode]
         xs = jnp.clip(xs, -band, width - 1 + band)
         ys = jnp.clip(ys, -band, height - 1 + band)
 
-    pad = _pad_width(mode)
-    padded = _pad_image(img, "zeros" if padding == "fill" else padding, pad)
-    values = _sample_core(padded, xs + pad, ys + pad, mode)
-    nothing = jnp.zeros((), dtype)
+    values = _sample_core(img, xs, ys, mode, "zeros" if padding == "fill" else padding)
     if padding == "fill":
         fill = _fill_vector(fill_value, img.shape[-1], dtype)
         coverage = _coverage(xs, width, mode) * _coverage(ys, height, mode)
         values = values + (1 - coverage)[..., None] * fill
-        nothing = fill
-    values = jnp.where(finite[..., None], values, nothing)
+    elif padding != "zeros":
+        values = jnp.where(finite[..., None], values, 0.0)
     return values.reshape(x.shape + channels).astype(out_dtype), valid
 
 
@@ -343,9 +421,10 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
 
 
 def _coverage(coord: Array, size: int, mode: str) -> Array:
-    """Σ of the interpolation weights of the taps inside `[0, size-1]` along one axis."""
-    base, weights, _ = _axis_weights(coord, mode, derivative=False)
+    """Σ of the interpolation weights of the taps inside `[0, size-1]` along one axis (the same
+    window as the zeros value, so that XLA computes it once)."""
+    taps = _window_taps(coord, size, mode, "zeros", derivative=False)
     return functools.reduce(jnp.add, [
-        jnp.where((base + off >= 0) & (base + off <= size - 1), w, 0.0)
-        for off, w in zip(_TAP_OFFSETS[mode], weights, strict=True)
+        w if size >= len(taps.weight) else jnp.where(taps.start + j < size, w, 0.0)
+        for j, w in enumerate(taps.weight)
     ])
