@@ -111,10 +111,11 @@ class LevelResidual(eqx.Module):
                                      robust=self.robust, robust_scale=self.robust_scale)
 
     def value_and_jacobian(self, y: Array, data: LevelData) -> tuple[Array, Array]:
-        """The residuals `(M,)` and their Jacobian w.r.t. the flattened `y`, `(M, 8)`."""
+        """The residuals `(M,)` and their Jacobian w.r.t. the flattened `y`, transposed: `(8, M)`
+        (the layout the forward-mode columns come out in; `(M, 8)` cost XLA:CPU a transpose)."""
         r, lin = jax.linearize(lambda y: self.plain(y, data), y)
         basis = jnp.eye(y.size, dtype=y.dtype).reshape((y.size,) + y.shape)
-        return r, jax.vmap(lin, out_axes=-1)(basis)
+        return r, jax.vmap(lin)(basis)
 
     def loss_and_coverage(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The loss (`Σ r² / Σ mask²`) and the fraction of the template's weight inside the image,
@@ -144,8 +145,8 @@ def _residual_jvp(residual: LevelResidual, primals, tangents):
         r = residual.plain(y, data)
         t_out = jnp.zeros_like(r)
     else:
-        r, jac = residual.value_and_jacobian(y, data)
-        t_out = jac @ t_y.reshape(-1)
+        r, jac_t = residual.value_and_jacobian(y, data)
+        t_out = t_y.reshape(-1) @ jac_t
     if not all(_is_zero(t) for t in jax.tree.leaves(t_data, is_leaf=_is_zero)):
         # the plain JVP needs every data tangent; the zero ones are cheap to make here
         t_data = jax.tree.map(lambda t, p: jnp.zeros_like(p) if _is_zero(t) else t, t_data, data,

@@ -53,8 +53,10 @@ def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -
     return 1 + int(math.floor(math.log2(side / coarsest)))
 
 
-def _blur_axis(image: Array, axis: int) -> Array:
-    """The binomial blur along `axis`, border reflected about the edge pixel (REFLECT_101)."""
+def _blur_axis(image: Array, axis: int, step: int = 1) -> Array:
+    """The binomial blur along `axis`, border reflected about the edge pixel (REFLECT_101), kept
+    at every `step`-th pixel (from the first): decimating here, rather than after, saves the
+    pixels that would be thrown away."""
     n = image.shape[axis]
     if n == 1:
         return image
@@ -66,7 +68,7 @@ def _blur_axis(image: Array, axis: int) -> Array:
     total = 0.0
     for k, weight in enumerate(_BINOMIAL):
         index = [slice(None)] * image.ndim
-        index[axis] = slice(k, k + n)
+        index[axis] = slice(k, k + n, step)
         total = total + (weight / 16.0) * padded[tuple(index)]
     return total
 
@@ -96,7 +98,8 @@ def pyr_down(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
     img = jnp.asarray(image)
     if img.ndim not in (2, 3):
         raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
-    return blur(img)[::2, ::2]
+    dtype, out_dtype = compute_dtype(img.dtype)
+    return _blur_axis(_blur_axis(img.astype(dtype), 0, 2), 1, 2).astype(out_dtype)
 
 
 def gaussian_pyramid(image: Float[ArrayLike, "H W *C"], levels: int) -> list[Array]:

@@ -20,6 +20,7 @@ import functools
 
 import equinox as eqx
 import jax
+import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -27,7 +28,7 @@ import optimistix as optx
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from ._checks import as_points, check_choice, compute_dtype
+from ._checks import check_choice, check_trailing, compute_dtype
 from ._residuals import LevelData, LevelResidual
 from .losses import LOSSES, ROBUST
 from .pyramid import (
@@ -84,43 +85,74 @@ class RefineResult(eqx.Module):
     coverage: Float[Array, ""]
 
 
-class _DampedNewtonInDtype(optx.DampedNewtonDescent):
-    """optimistix's damped-Newton (Levenberg–Marquardt) descent, with the trust-region step size
-    cast to the residuals' dtype.
+class _NormalEquationsState(eqx.Module):
+    jtj: Array  # (n, n), J^T J at the last accepted point
+    jtr: Array  # (n,), J^T r there
+    y_zero: object  # zeros of the structure of y, to unflatten the step
 
-    optimistix 0.1 creates the step size in JAX's default float dtype; with x64 enabled a float32
-    problem then fails inside lineax ("Vector and operator structures do not match"), since the
-    damping row `sqrt(λ) y` comes out float64. Casting keeps the whole solve in the problem's dtype.
+
+class _NormalEquationsDescent(optx.AbstractDescent):
+    """The damped-Newton (Levenberg–Marquardt) descent of `optimistix.LevenbergMarquardt`,
+    through the normal equations formed once per accepted point.
+
+    The step solves `(JᵀJ + λI) δ = Jᵀr`, `λ = 1 / step_size`, as optimistix's
+    `DampedNewtonDescent` with `lineax.Normal(lineax.Cholesky())` does, but `JᵀJ` (8×8) and
+    `Jᵀr` are computed in `query`, when a point is accepted, and only they are kept in the
+    descent's state. optimistix's own descent keeps the whole `N × 8` Jacobian there and forms the
+    normal equations again at every step, rejected ones included; under `jax.vmap` its while loop
+    then selects and copies that Jacobian per element and step, which made a vmapped batch slower
+    per item than single calls.
+
+    Everything is computed in the residuals' dtype: optimistix 0.1 creates the step size in JAX's
+    default float dtype, which with x64 enabled would otherwise turn a float32 problem float64.
     """
 
-    def step(self, step_size, state):
-        dtype = jnp.result_type(*jax.tree.leaves(state.f_info.residual))
-        return super().step(jnp.asarray(step_size, dtype), state)
+    def init(self, y, f_info_struct) -> _NormalEquationsState:
+        flat, _ = jax.flatten_util.ravel_pytree(y)
+        dtype = jnp.result_type(*jax.tree.leaves(f_info_struct.residual))
+        n = flat.size
+        return _NormalEquationsState(jnp.zeros((n, n), dtype), jnp.zeros(n, dtype),
+                                     jax.tree.map(jnp.zeros_like, y))
+
+    def query(self, y, f_info, state: _NormalEquationsState) -> _NormalEquationsState:
+        jac = f_info.jac.as_matrix()
+        residual = jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(f_info.residual)])
+        return _NormalEquationsState(jac.T @ jac, jac.T @ residual, state.y_zero)
+
+    def step(self, step_size, state: _NormalEquationsState):
+        dtype = state.jtr.dtype
+        step_size = jnp.asarray(step_size, dtype)
+        # as optimistix: a vanishing step size means infinite damping (a zero step)
+        positive = step_size > jnp.finfo(dtype).eps
+        damping = jnp.where(positive, 1 / jnp.where(positive, step_size, 1), jnp.finfo(dtype).max)
+        factor = jax.scipy.linalg.cho_factor(state.jtj + damping * jnp.eye(state.jtr.size,
+                                                                          dtype=dtype))
+        delta = jax.scipy.linalg.cho_solve(factor, state.jtr)
+        unravel = jax.flatten_util.ravel_pytree(state.y_zero)[1]
+        return unravel(-delta), optx.RESULTS.successful
 
 
 @functools.lru_cache(maxsize=32)
 def default_solver(dtype=jnp.float32, rtol: float | None = None,
                    atol: float | None = None) -> optx.LevenbergMarquardt:
-    """The default solver: `optimistix.LevenbergMarquardt` with per-dtype tolerances.
+    """The default solver: `optimistix.LevenbergMarquardt` with per-dtype tolerances, its descent
+    solving the 8×8 normal equations (`_NormalEquationsDescent`).
 
-    float32: `rtol=1e-5, atol=1e-6`; float64: `rtol=1e-8, atol=1e-10` (either can be overridden).
+    float32: `rtol=1e-5, atol=1e-3`; float64: `rtol=1e-8, atol=1e-6` (either can be overridden).
     Cached, so that the same arguments give the same object and no recompilation.
     """
     dtype = jnp.dtype(dtype)
     default_rtol, default_atol = _DEFAULT_TOLERANCES.get(dtype, _DEFAULT_TOLERANCES[
         jnp.dtype(jnp.float32)])
-    # The damped Gauss-Newton system is 8x8: solving it through the normal equations costs a
-    # Cholesky of J^T J, where lineax's default QR factorises the whole (N + 8) x 8 Jacobian.
-    linear_solver = lx.Normal(lx.Cholesky())
     solver = optx.LevenbergMarquardt(
         rtol=default_rtol if rtol is None else float(rtol),
         atol=default_atol if atol is None else float(atol),
-        linear_solver=linear_solver,
     )
-    return eqx.tree_at(lambda s: s.descent, solver, _DampedNewtonInDtype(linear_solver))
+    return eqx.tree_at(lambda s: s.descent, solver, _NormalEquationsDescent())
 
 
 class _Options(eqx.Module):
+    dtype: np.dtype = eqx.field(static=True)
     levels: int = eqx.field(static=True)
     loss: str = eqx.field(static=True)
     robust: str | None = eqx.field(static=True)
@@ -149,8 +181,13 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
 
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
-    dtype = corners.dtype
+    # the conversions happen here, compiled, rather than as eager operations in
+    # `refine_corners`, whose dispatch cost ~1 ms per call
+    dtype = options.dtype
+    template, image = _as_hwc(template).astype(dtype), _as_hwc(image).astype(dtype)
+    corners = jnp.asarray(corners, dtype)
     height, width, channels = template.shape
+    mask = jnp.ones((height, width), dtype) if mask is None else jnp.asarray(mask, dtype)
     raw_template, raw_image, raw_mask = template, image, mask
     if options.prefilter:
         # as ECC's gaussFiltSize: a light blur of the finest level smooths the kinks that the
@@ -220,14 +257,20 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
 _refine_jit = eqx.filter_jit(_refine)
 
 
-def _as_image(x, name: str) -> Array:
-    a = jnp.asarray(x)
+def _as_hwc(x) -> Array:
+    return x if x.ndim == 3 else x[..., None]
+
+
+def _as_image(x, name: str):
+    """`x` as an array (a NumPy one unless it already is a JAX array or tracer), checked to be an
+    `(H, W)` or `(H, W, C)` real image; its `(H, W, C)` shape."""
+    a = x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
     if a.ndim not in (2, 3):
         raise ValueError(f"`{name}` must have shape (H, W) or (H, W, C), got shape {a.shape}; "
                          "use jax.vmap for batches")
     if not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
         raise TypeError(f"`{name}` must be a real floating or integer array, got {a.dtype}")
-    return a if a.ndim == 3 else a[..., None]
+    return a, tuple(a.shape) if a.ndim == 3 else tuple(a.shape) + (1,)
 
 
 def refine_corners(
@@ -294,20 +337,21 @@ def refine_corners(
     The refined corners do not depend on the initial ones locally (zero gradient), except where
     the initial corners are returned.
     """
-    t = _as_image(template, "template")
-    img = _as_image(image, "image")
-    if jnp.ndim(template) != jnp.ndim(image) or t.shape[-1] != img.shape[-1]:
+    t, t_shape = _as_image(template, "template")
+    img, img_shape = _as_image(image, "image")
+    if t.ndim != img.ndim or t_shape[-1] != img_shape[-1]:
         raise ValueError(
-            f"`template` {tuple(jnp.shape(template))} and `image` {tuple(jnp.shape(image))} "
-            "must have the same number of channels"
+            f"`template` {tuple(t.shape)} and `image` {tuple(img.shape)} must have the same "
+            "number of channels"
         )
-    c = as_points(corners, "corners", 4)
+    check_trailing(corners, "corners", (4, 2), "(4, 2)")
+    c = corners if isinstance(corners, (jax.Array, np.ndarray)) else np.asarray(corners)
     if c.ndim != 2:
         raise ValueError(f"`corners` must have shape (4, 2), got shape {c.shape}; use jax.vmap "
                          "for batches")
-    height, width = t.shape[:2]
-    if min(img.shape[:2]) < 2:
-        raise ValueError(f"`image` must be at least 2x2 pixels, got shape {img.shape[:2]}")
+    height, width = t_shape[:2]
+    if min(img_shape[:2]) < 2:
+        raise ValueError(f"`image` must be at least 2x2 pixels, got shape {img_shape[:2]}")
     check_choice(loss, "loss", LOSSES)
     check_choice(robust, "robust", ROBUST)
     if levels is None:
@@ -326,14 +370,12 @@ def refine_corners(
     if not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}")
     dtype, _ = compute_dtype(t.dtype, img.dtype, c.dtype)
-    if mask is None:
-        m = jnp.ones((height, width), dtype)
-    else:
-        m = jnp.asarray(mask)
-        if m.shape != (height, width):
+    m = None
+    if mask is not None:
+        m = mask if isinstance(mask, (jax.Array, np.ndarray)) else np.asarray(mask)
+        if tuple(m.shape) != (height, width):
             raise ValueError(f"`mask` must have the template's shape {(height, width)}, got "
-                             f"{m.shape}")
-        m = m.astype(dtype)
+                             f"{tuple(m.shape)}")
     coarse_solver = None
     if solver is None:
         solver = default_solver(dtype, rtol, atol)
@@ -343,7 +385,6 @@ def refine_corners(
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
-    options = _Options(levels, loss, robust, float(robust_scale), max_steps, float(min_coverage),
-                       bool(prefilter), bool(polish))
-    return _refine_jit(t.astype(dtype), img.astype(dtype), c.astype(dtype), m, solver,
-                       coarse_solver, options)
+    options = _Options(dtype, levels, loss, robust, float(robust_scale), max_steps,
+                       float(min_coverage), bool(prefilter), bool(polish))
+    return _refine_jit(t, img, c, m, solver, coarse_solver, options)
