@@ -16,19 +16,22 @@ Derivatives come from a `jax.custom_jvp` rule rather than from autodiff through 
 The taps are `floor(x) + k`: at integer positions the derivative is the one-sided difference
 towards `+x`, never zero as it would be with `ceil(x)` for the upper tap.
 
-Implementation: no padded copy of the image. Along each axis a point has K taps (K = 1, 2, 4 for
-nearest, bilinear, bicubic), each a pixel index inside the image and a weight:
+Implementation (shaped by what XLA:CPU runs fast: one loop, no image copy, no selects on the
+output). Along each axis a point has K taps (K = 1, 2, 4 for nearest, bilinear, bicubic), each a
+pixel index inside the image and a weight:
 
-- `"zeros"` and `"fill"` (every mode) and `"border"` (nearest, bilinear): a window of K
-  consecutive pixels clipped into the image, pixel `p` weighted by the kernel at `x - p`, which
-  vanishes at the window's pixels that are not taps, while the taps left out are outside the image
-  (for `"border"` the coordinate is clipped to the pixel centres first);
+- `"zeros"` (every mode) and `"border"` (nearest, bilinear): a window of K consecutive pixels
+  clipped into the image, pixel `p` weighted by the kernel at `x - p`, which vanishes at the
+  window's pixels that are not taps, while the taps left out are outside the image (for
+  `"border"` the coordinate is clipped to the pixel centres first);
 - `"reflection"` and bicubic `"border"`: the taps `floor(x) + k` one by one, each index
   reflected or clamped into the image.
 
-The K × K taps of a point are then K² gathers of one pixel's C values from the flat image, with
-no per-tap masks. `"fill"` is the `"zeros"` result plus the fill value times the weight that fell
-outside. Cost: one pass over the output, reading K² pixels per point; the image is not copied.
+The K × K taps of a point are K² gathers of one pixel's C values from the flat image (for the
+derivative pass, K runs of K·C values of a window). `"fill"` is `fill_value` plus the zeros
+sample of `image - fill_value` (the weight outside the image reads `fill_value`). Non-finite
+coordinates get zero weights. Cost: one pass over the output, reading K² pixels per point; the
+image is copied only for `"fill"` and for an axis shorter than K.
 """
 
 from __future__ import annotations
@@ -127,21 +130,15 @@ def _to_index(f: Array, size: int) -> Array:
         jnp.int32)
 
 
-def _window_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
-    """Taps as a window of K consecutive pixels clipped into the image (zeros, fill, border).
+def _window_taps(c: Array, size: int, mode: str, derivative: bool) -> _Taps:
+    """Taps as a window of K consecutive pixels clipped into the image (zeros; border nearest and
+    bilinear, on coordinates clipped to the pixel centres).
 
     Each pixel `p` of the window weighs `kernel(c - p)`: the kernel vanishes at the pixels that
     are not taps of `c`, and the taps left out of the window are outside the image, where zeros
-    read 0. For `"border"` the coordinate is clipped to the pixel centres first, which for the
-    nearest and bilinear kernels is the same as clamping each tap (not for bicubic). An axis
-    shorter than K is zero-padded to K by `_interpolate`. Far coordinates are already clipped to
-    the band of `_BAND`.
+    read 0. An axis shorter than K is zero-padded to K by `_interpolate`.
     """
     k = len(_TAP_OFFSETS[mode])
-    if padding == "border":
-        # the right derivative of the clip: at the last centre the border value stays constant
-        moving = (c >= 0) & (c < size - 1)
-        c = jnp.clip(c, 0, size - 1)
     base = jnp.round(c) if mode == "nearest" else jnp.floor(c)
     start = jnp.clip(_to_index(base, size) + _TAP_OFFSETS[mode][0], 0, max(size, k) - k)
     if mode == "nearest":
@@ -151,8 +148,10 @@ def _window_taps(c: Array, size: int, mode: str, padding: str, derivative: bool)
     distance = [c - start.astype(c.dtype) - j for j in range(k)]
     if mode == "bilinear":
         weight = [jnp.maximum(1 - jnp.abs(d), 0) for d in distance]
-        dweight = [jnp.where(d >= 0, jnp.where(d < 1, -1.0, 0.0), jnp.where(d >= -1, 1.0, 0.0))
-                   .astype(c.dtype) for d in distance]
+        # right derivatives of the tents at d0 = c - start in [-1, 2): (1, 0) left of the window,
+        # (-1, 1) inside it, (0, -1) right of it (d0 = 2 only for clipped points, slope 0)
+        left, inside = ((distance[0] < b).astype(c.dtype) for b in (0, 1))
+        dweight = [2 * left - inside, 2 * inside - left - 1]
     else:
         weight, dweight = [], []
         for d in distance:
@@ -160,11 +159,7 @@ def _window_taps(c: Array, size: int, mode: str, padding: str, derivative: bool)
             (wn, dn), (wf, df) = _keys_near(s), _keys_far(s)
             weight.append(jnp.where(s < 1, wn, jnp.where(s < 2, wf, 0.0)))
             dweight.append(jnp.sign(d) * jnp.where(s < 1, dn, jnp.where(s < 2, df, 0.0)))
-    if not derivative:
-        return _Taps(weight, None, start)
-    if padding == "border":
-        dweight = [jnp.where(moving, dw, 0.0) for dw in dweight]
-    return _Taps(weight, dweight, start)
+    return _Taps(weight, dweight if derivative else None, start)
 
 
 def _separate_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
@@ -203,28 +198,72 @@ def _reflect_index(i: Array, size: int) -> Array:
     return jnp.where(m > size - 1, period - m, m)
 
 
+def _reflect_coordinate(c: Array, size: int) -> tuple[Array, Array]:
+    """Real coordinates reflected about the first and last pixel centres into `[0, size - 1]`,
+    and the derivative of the reflection (±1, from the right).
+
+    The interpolant of the reflected image is symmetric about both centres, so sampling it at the
+    reflected coordinate gives exactly what tap-by-tap reflection (torch's rule) gives.
+    """
+    if size == 1:
+        return jnp.zeros_like(c), jnp.zeros_like(c)
+    period = 2 * (size - 1)
+    m = jnp.mod(c, period)
+    mirrored = m > size - 1
+    return jnp.where(mirrored, period - m, m), jnp.where(mirrored, -1.0, 1.0).astype(c.dtype)
+
+
 def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
-    if padding == "reflection" or (padding == "border" and mode == "bicubic"):
-        return _separate_taps(c, size, mode, padding, derivative)
-    return _window_taps(c, size, mode, padding, derivative)
+    """The taps of the coordinates `c` along an axis of `size` pixels.
+
+    Non-finite coordinates get zero weights (with zeros: a point far outside). The others are
+    reflected into the image (`"reflection"`) or clipped: to the pixel centres for a `"border"`
+    window (where nearest and bilinear read the edge pixel, as clamped taps do), else to the band
+    `[-BAND, size - 1 + BAND]` outside which no value changes. The derivative of that step (0
+    where clipped or non-finite, ±1 where reflected, from the right) is folded into the weight
+    derivatives here rather than left to autodiff: the JVPs of `where` and `clip` (selects) keep
+    XLA:CPU from vectorising the sampling loop (measured 3x slower forward-mode derivatives).
+    """
+    window = padding == "zeros" or (padding == "border" and mode != "bicubic")
+    finite = jnp.isfinite(c)
+    if padding == "reflection":
+        c, slope = _reflect_coordinate(jnp.where(finite, c, 0.0), size)
+        slope = slope * finite
+    else:
+        lo, hi = (0, size - 1) if padding == "border" and window else (-_BAND[mode],
+                                                                       size - 1 + _BAND[mode])
+        slope = ((c >= lo) & (c < hi)).astype(c.dtype)  # false for NaN and ±Inf
+        c = jnp.clip(jnp.where(finite, c, lo), lo, hi)
+    if window:
+        taps = _window_taps(c, size, mode, derivative)
+    else:
+        taps = _separate_taps(c, size, mode, padding, derivative)
+    if padding != "zeros":  # no weight vanishes at the point that stands in for a non-finite one
+        taps = taps._replace(weight=[w * finite for w in taps.weight])
+    if derivative:
+        taps = taps._replace(dweight=[dw * slope for dw in taps.dweight])
+    return taps
 
 
-def _pixels(flat: Array, index: Array, channels: int) -> Array:
-    """The `channels` values of the pixels at the flat offsets `index` (shape S): S + (C,)."""
+def _pixels(flat: Array, index: Array, channels: int, count: int = 1) -> Array:
+    """The `channels` values of `count` consecutive pixels from the flat offsets `index` (shape
+    S): shape S + (C,), or S + (count, C) if `count > 1`."""
     dims = jax.lax.GatherDimensionNumbers(
         offset_dims=(index.ndim,), collapsed_slice_dims=(), start_index_map=(0,)
     )
-    return jax.lax.gather(flat, index[..., None], dims, slice_sizes=(channels,),
-                          mode="promise_in_bounds")
+    run = jax.lax.gather(flat, index[..., None], dims, slice_sizes=(count * channels,),
+                         mode="promise_in_bounds")
+    return run if count == 1 else run.reshape(index.shape + (count, channels))
 
 
 def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, derivative: bool):
     """Value (and d/dx, d/dy if `derivative`) of the interpolant of `image` (H, W, C) at (x, y).
 
-    `x`, `y` are finite and, except for `"reflection"` (reflected into the image), clipped to the
-    band of `_BAND`. The `K × K` taps of a point are `K²` gathers of the `C` values of one pixel
-    from the flat image (measured on XLA:CPU: faster than gathering runs of `K·C` values or a
-    whole window in one gather). Shapes: x, y `S`; results `S + (C,)`.
+    Any real `x`, `y` (see `_axis_taps`). The `K × K` taps of a point are `K²` gathers of the `C`
+    values of one pixel from the flat image; measured on XLA:CPU, that beats gathering runs of
+    `K·C` values or a whole window in one gather, except for the derivative pass of a window,
+    where XLA materialises the gathered taps for several loops and K runs are faster.
+    Shapes: x, y `S`; results `S + (C,)`.
     """
     tx = _axis_taps(x, image.shape[1], mode, padding, derivative)
     ty = _axis_taps(y, image.shape[0], mode, padding, derivative)
@@ -242,7 +281,11 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
         offsets = [[iy * (width * channels) + ix * channels for ix in tx.index]
                    for iy in ty.index]
     flat = image.reshape(-1)
-    tap_rows = [[_pixels(flat, o, channels) for o in row] for row in offsets]  # K × K, S + (C,)
+    if derivative and tx.start is not None:  # K runs of K·C values
+        runs = [_pixels(flat, row[0], channels, k) for row in offsets]
+        tap_rows = [[run[..., j, :] for j in range(k)] for run in runs]
+    else:
+        tap_rows = [[_pixels(flat, o, channels) for o in row] for row in offsets]  # K × K, S + (C,)
     rows = [_combine(tx.weight, taps) for taps in tap_rows]  # each S + (C,)
     value = _combine(ty.weight, rows)
     if not derivative:
@@ -297,19 +340,6 @@ _sample_core.defjvp(_sample_core_jvp, symbolic_zeros=True)
 
 def _channel_products(derivative: Array, tangent: Array) -> Array:
     return jnp.stack([derivative[..., c] * tangent for c in range(derivative.shape[-1])], axis=-1)
-
-
-def _reflect_coordinate(c: Array, size: int) -> Array:
-    """Reflect real coordinates about the first and last pixel centres into `[0, size - 1]`.
-
-    The interpolant of the reflected image is symmetric about both centres, so sampling it at the
-    reflected coordinate gives exactly what tap-by-tap reflection (torch's rule) gives.
-    """
-    if size == 1:
-        return jnp.zeros_like(c)
-    period = 2 * (size - 1)
-    m = jnp.mod(c, period)
-    return jnp.where(m > size - 1, period - m, m)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -390,24 +420,12 @@ def sample(
 
     finite = jnp.isfinite(x) & jnp.isfinite(y)
     valid = finite & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
-    band = _BAND[mode]
-    # double where: the non-finite coordinates are replaced before any arithmetic touches them;
-    # for zeros and fill by -band, where every tap weighs 0
-    nowhere = 0.0 if padding in ("border", "reflection") else -band
-    xs, ys = (jnp.where(jnp.isfinite(c), c, nowhere) for c in (x, y))
-    if padding == "reflection":
-        xs, ys = _reflect_coordinate(xs, width), _reflect_coordinate(ys, height)
-    else:
-        xs = jnp.clip(xs, -band, width - 1 + band)
-        ys = jnp.clip(ys, -band, height - 1 + band)
-
-    values = _sample_core(img, xs, ys, mode, "zeros" if padding == "fill" else padding)
     if padding == "fill":
+        # Σ_inside w (img - fill) + fill = the zeros sample plus fill times the weight outside
         fill = _fill_vector(fill_value, img.shape[-1], dtype)
-        coverage = _coverage(xs, width, mode) * _coverage(ys, height, mode)
-        values = values + (1 - coverage)[..., None] * fill
-    elif padding != "zeros":
-        values = jnp.where(finite[..., None], values, 0.0)
+        values = _sample_core(img - fill, x, y, mode, "zeros") + fill
+    else:
+        values = _sample_core(img, x, y, mode, padding)
     return values.reshape(x.shape + channels).astype(out_dtype), valid
 
 
@@ -418,13 +436,3 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
             f"`fill_value` must be a scalar or have shape ({channels},), got shape {fill.shape}"
         )
     return jnp.broadcast_to(fill, (channels,))
-
-
-def _coverage(coord: Array, size: int, mode: str) -> Array:
-    """Σ of the interpolation weights of the taps inside `[0, size-1]` along one axis (the same
-    window as the zeros value, so that XLA computes it once)."""
-    taps = _window_taps(coord, size, mode, "zeros", derivative=False)
-    return functools.reduce(jnp.add, [
-        w if size >= len(taps.weight) else jnp.where(taps.start + j < size, w, 0.0)
-        for j, w in enumerate(taps.weight)
-    ])
