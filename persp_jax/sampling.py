@@ -16,22 +16,22 @@ Derivatives come from a `jax.custom_jvp` rule rather than from autodiff through 
 The taps are `floor(x) + k`: at integer positions the derivative is the one-sided difference
 towards `+x`, never zero as it would be with `ceil(x)` for the upper tap.
 
-Implementation (shaped by what XLA:CPU runs fast: one loop, no image copy, no selects on the
-output). Along each axis a point has K taps (K = 1, 2, 4 for nearest, bilinear, bicubic), each a
-pixel index inside the image and a weight:
+Implementation (shaped by what XLA:CPU runs fast: one loop over the output with no selects on
+it, no copy of the image where avoidable). Along each axis a point has K taps (K = 1, 2, 4 for
+nearest, bilinear, bicubic): K weights for a window of K consecutive pixels.
 
-- `"zeros"` (every mode) and `"border"` (nearest, bilinear): a window of K consecutive pixels
-  clipped into the image, pixel `p` weighted by the kernel at `x - p`, which vanishes at the
-  window's pixels that are not taps, while the taps left out are outside the image (for
-  `"border"` the coordinate is clipped to the pixel centres first);
-- `"reflection"` and bicubic `"border"`: the taps `floor(x) + k` one by one, each index
-  reflected or clamped into the image.
+- Nearest and bilinear with `"zeros"` or `"border"` (the common case): a window of the image
+  itself, clipped into it; pixel `p` weighs the kernel at `x - p`, which vanishes at the window's
+  pixels that are not taps, while the taps left out are outside the image (for `"border"` the
+  coordinate is clipped to the pixel centres first, which for these kernels is clamping each tap).
+- Bicubic, and `"reflection"`: the taps `floor(x) + k` as a window of the image padded once (1-4
+  pixels: zeros, edge or reflection), since clamping or reflecting each tap is no window of the
+  image; the weights come from the fractional part.
 
-The K × K taps of a point are K² gathers of one pixel's C values from the flat image (for the
-derivative pass, K runs of K·C values of a window). `"fill"` is `fill_value` plus the zeros
-sample of `image - fill_value` (the weight outside the image reads `fill_value`). Non-finite
-coordinates get zero weights. Cost: one pass over the output, reading K² pixels per point; the
-image is copied only for `"fill"` and for an axis shorter than K.
+The K × K taps of a point are K² gathers of one pixel's C values from the flat image, or K runs
+of K·C values (bicubic, and the derivative pass). `"fill"` is `fill_value` plus the zeros sample
+of `image - fill_value`. Non-finite coordinates get zero weights. Cost: one pass over the output
+reading K² pixels per point, plus a copy of the image for bicubic, `"reflection"` and `"fill"`.
 """
 
 from __future__ import annotations
@@ -102,14 +102,14 @@ _BAND = {"nearest": 1, "bilinear": 1, "bicubic": 2}
 
 
 class _Taps(NamedTuple):
-    """The K taps of the points along one axis, K arrays each of the points' shape: the weights,
-    their derivatives w.r.t. the coordinate (from the right), and the pixels they weigh, all
-    inside the image: `start + j` for a window of consecutive pixels, else `index[j]`."""
+    """The K taps of the points along one axis, K arrays each of the points' shape: the weights
+    and their derivatives w.r.t. the coordinate (from the right), for the K consecutive pixels
+    from `start` of the image padded by `pad` pixels on each side."""
 
     weight: list[Array]
     dweight: list[Array] | None
-    start: Array | None = None
-    index: list[Array] | None = None
+    start: Array
+    pad: int = 0
 
 
 def _to_index(f: Array, size: int) -> Array:
@@ -131,8 +131,8 @@ def _to_index(f: Array, size: int) -> Array:
 
 
 def _window_taps(c: Array, size: int, mode: str, derivative: bool) -> _Taps:
-    """Taps as a window of K consecutive pixels clipped into the image (zeros; border nearest and
-    bilinear, on coordinates clipped to the pixel centres).
+    """Taps as a window of K consecutive pixels clipped into the image (nearest and bilinear with
+    zeros; with border, on coordinates clipped to the pixel centres).
 
     Each pixel `p` of the window weighs `kernel(c - p)`: the kernel vanishes at the pixels that
     are not taps of `c`, and the taps left out of the window are outside the image, where zeros
@@ -162,11 +162,10 @@ def _window_taps(c: Array, size: int, mode: str, derivative: bool) -> _Taps:
     return _Taps(weight, dweight if derivative else None, start)
 
 
-def _separate_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
-    """Taps `floor(c) + offset` (`round(c)` for nearest) one by one, each index clamped
-    (`"border"`) or reflected (`"reflection"`) into the image: per-tap padding rules that no
-    window of pixels expresses."""
-    offsets = _TAP_OFFSETS[mode]
+def _padded_taps(c: Array, size: int, mode: str, derivative: bool) -> _Taps:
+    """Taps `floor(c) + offset` (`round(c)` for nearest) as a window of the image padded by
+    `_pad_width(mode)` pixels on each side (bicubic; reflection), weights from the fractional
+    part: per-tap clamping or reflection, which no window of the unpadded image expresses."""
     if mode == "nearest":
         # round half to even, as torch's grid_sample (nearbyint)
         base = jnp.round(c)
@@ -181,21 +180,24 @@ def _separate_taps(c: Array, size: int, mode: str, padding: str, derivative: boo
             (w0, d0), (w1, d1) = _keys_far(t + 1), _keys_near(t)
             (w2, d2), (w3, d3) = _keys_near(1 - t), _keys_far(2 - t)
             weight, dweight = [w0, w1, w2, w3], [d0, d1, -d2, -d3]
-    b = _to_index(base, size)
-    if padding == "border":
-        index = [jnp.clip(b + off, 0, size - 1) for off in offsets]
-    else:
-        index = [_reflect_index(b + off, size) for off in offsets]
-    return _Taps(weight, dweight if derivative else None, index=index)
+    pad = _pad_width(mode)
+    start = _to_index(base, size) + (_TAP_OFFSETS[mode][0] + pad)
+    return _Taps(weight, dweight if derivative else None, start, pad)
 
 
-def _reflect_index(i: Array, size: int) -> Array:
-    """Reflect integer pixel indices about the first and last pixel: `-1 -> 1`, `size -> size-2`."""
-    if size == 1:
-        return jnp.zeros_like(i)
-    period = 2 * (size - 1)
-    m = jnp.mod(i, period)
-    return jnp.where(m > size - 1, period - m, m)
+def _pad_width(mode: str) -> int:
+    """Pixels of padding so that every tap of a coordinate inside the band is in the image."""
+    offsets = _TAP_OFFSETS[mode]
+    return _BAND[mode] + max(-offsets[0], offsets[-1])
+
+
+def _pad_image(img: Array, padding: str, width: int) -> Array:
+    if padding == "zeros":
+        return jnp.pad(img, ((width, width), (width, width), (0, 0)))
+    if padding == "border" or min(img.shape[:2]) == 1:
+        return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="edge")
+    # numpy's "reflect" (edge pixel not repeated) is the reflection about the pixel centres
+    return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="reflect")
 
 
 def _reflect_coordinate(c: Array, size: int) -> tuple[Array, Array]:
@@ -224,7 +226,8 @@ def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -
     derivatives here rather than left to autodiff: the JVPs of `where` and `clip` (selects) keep
     XLA:CPU from vectorising the sampling loop (measured 3x slower forward-mode derivatives).
     """
-    window = padding == "zeros" or (padding == "border" and mode != "bicubic")
+    # windows of the image itself for nearest and bilinear with zeros and border: no image copy
+    window = padding in ("zeros", "border") and mode != "bicubic"
     finite = jnp.isfinite(c)
     if padding == "reflection":
         c, slope = _reflect_coordinate(jnp.where(finite, c, 0.0), size)
@@ -237,7 +240,7 @@ def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -
     if window:
         taps = _window_taps(c, size, mode, derivative)
     else:
-        taps = _separate_taps(c, size, mode, padding, derivative)
+        taps = _padded_taps(c, size, mode, derivative)
     if padding != "zeros":  # no weight vanishes at the point that stands in for a non-finite one
         taps = taps._replace(weight=[w * finite for w in taps.weight])
     if derivative:
@@ -259,29 +262,27 @@ def _pixels(flat: Array, index: Array, channels: int, count: int = 1) -> Array:
 def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, derivative: bool):
     """Value (and d/dx, d/dy if `derivative`) of the interpolant of `image` (H, W, C) at (x, y).
 
-    Any real `x`, `y` (see `_axis_taps`). The `K × K` taps of a point are `K²` gathers of the `C`
-    values of one pixel from the flat image; measured on XLA:CPU, that beats gathering runs of
-    `K·C` values or a whole window in one gather, except for the derivative pass of a window,
-    where XLA materialises the gathered taps for several loops and K runs are faster.
+    Any real `x`, `y` (see `_axis_taps`). Measured on XLA:CPU, the bilinear and nearest value is
+    fastest as `K²` gathers of the `C` values of one pixel from the flat image (rather than runs
+    of `K·C` values or a whole window in one gather); bicubic, and the derivative pass (where XLA
+    materialises the gathered taps for several loops), as `K` runs of `K·C` values.
     Shapes: x, y `S`; results `S + (C,)`.
     """
     tx = _axis_taps(x, image.shape[1], mode, padding, derivative)
     ty = _axis_taps(y, image.shape[0], mode, padding, derivative)
     k = len(_TAP_OFFSETS[mode])
+    if tx.pad:
+        image = _pad_image(image, padding, tx.pad)
     short = (max(k - image.shape[0], 0), max(k - image.shape[1], 0))
     if any(short):  # a window needs K pixels along each axis: zeros beyond the image
         image = jnp.pad(image, ((0, short[0]), (0, short[1]), (0, 0)))
     _, width, channels = image.shape
-    if tx.start is not None:
-        # windows on both axes: one offset per point, then constants (measured 10 % faster than
-        # adding row and column offsets per tap)
-        first = (ty.start * width + tx.start) * channels
-        offsets = [[first + (r * width + j) * channels for j in range(k)] for r in range(k)]
-    else:
-        offsets = [[iy * (width * channels) + ix * channels for ix in tx.index]
-                   for iy in ty.index]
+    # one offset per point, then constants (measured 10 % faster than adding row and column
+    # offsets per tap)
+    first = (ty.start * width + tx.start) * channels
+    offsets = [[first + (r * width + j) * channels for j in range(k)] for r in range(k)]
     flat = image.reshape(-1)
-    if derivative and tx.start is not None:  # K runs of K·C values
+    if derivative or k == 4:  # K runs of K·C values
         runs = [_pixels(flat, row[0], channels, k) for row in offsets]
         tap_rows = [[run[..., j, :] for j in range(k)] for run in runs]
     else:

@@ -182,6 +182,20 @@ def test_gradient_at_integer_positions_is_right_derivative(mode):
     assert np.all(np.abs(grad) > 0)
 
 
+@pytest.mark.parametrize("padding", ["zeros", "border", "fill"])
+def test_gradient_at_the_edges_is_right_derivative(padding):
+    # the edge centres, the ends of the band where the value reaches the padding, and beyond
+    x = jnp.array([-3.0, -1.5, -1.0, -0.5, 0.0, 8.0, 8.5, 9.0, 12.0])
+    y = jnp.full(x.shape, 3.0)
+
+    def value(x, y):
+        return sample(IMAGE, x, y, padding=padding, fill_value=0.5)[0][..., 0]
+
+    grad = jax.vmap(jax.grad(value))(x, y)
+    h = 1e-7
+    np.testing.assert_allclose(grad, (value(x + h, y) - value(x, y)) / h, rtol=1e-5, atol=1e-6)
+
+
 def test_forward_mode_matches_reverse_mode():
     x, y = jnp.asarray(X[:10] + 0.1), jnp.asarray(Y[:10] + 0.2)
 
