@@ -39,7 +39,7 @@ from jax import Array
 from jax.custom_derivatives import SymbolicZero
 
 from .losses import photometric_residuals
-from .pyramid import blur, from_level, to_level
+from .pyramid import from_level, to_level
 from .sampling import sample
 from .synthesis import quad_to_quad, transform_points
 from .warp import template_corners
@@ -74,9 +74,6 @@ class LevelResidual(eqx.Module):
     are the corners in level-`level` pixels.
 
     `warped` also gives the per-pixel validity (for the coverage of the template in the image).
-    With `blur_warped` (the finest level only: `level == 0`), the sampled values are blurred in
-    the template's frame (`pyramid.blur` of the `(height, width)` grid of samples), for a
-    template blurred by the same kernel.
     """
 
     level: int = eqx.field(static=True)
@@ -85,7 +82,6 @@ class LevelResidual(eqx.Module):
     loss: str = eqx.field(static=True)
     robust: str | None = eqx.field(static=True)
     robust_scale: float = eqx.field(static=True)
-    blur_warped: bool = eqx.field(static=True, default=False)
 
     def warped(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The image values where the template pixels land `(N, C)`, and their validity `(N,)`.
@@ -102,8 +98,6 @@ class LevelResidual(eqx.Module):
         height, width = data.image.shape[:2]
         inside = (_ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y))
         values, _ = sample(data.image, x, y, padding="border")
-        if self.blur_warped:
-            values = blur(values.reshape(self.height, self.width, -1)).reshape(values.shape)
         return values, jnp.where(finite, inside, 0.0)
 
     def __call__(self, y: Array, data: LevelData) -> Array:

@@ -70,7 +70,7 @@ class RefineResult(eqx.Module):
     - `success`: a solve at the finest level succeeded, the result is finite, not worse than the
       start, and at least `min_coverage` of the template lies inside the image.
     - `num_steps`: solver steps per solve, coarsest level first: `(levels,)`, or `(levels + 1,)`
-      with `prefilter` and `polish`, whose last solve is the polish at the finest level.
+      with `prefilter` and `polish`, whose last solve is on the unfiltered finest level.
     - `level_success`: whether each of those solves reported success, same shape.
     - `coverage`: the fraction of the (masked) template inside the image at `corners`.
     """
@@ -188,7 +188,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     corners = jnp.asarray(corners, dtype)
     height, width, channels = template.shape
     mask = jnp.ones((height, width), dtype) if mask is None else jnp.asarray(mask, dtype)
-    raw_image = image
+    raw_template, raw_image, raw_mask = template, image, mask
     if options.prefilter:
         # as ECC's gaussFiltSize: a light blur of the finest level smooths the kinks that the
         # bilinear interpolant of a noisy image puts into the loss
@@ -204,24 +204,20 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     masks = [m if level == 0 and not options.prefilter
              else m * jnp.asarray(_border_weight(m.shape), m.dtype)
              for level, m in enumerate(masks)]
-    stages = [(level, templates[level], images[level], masks[level], False)
+    stages = [(level, templates[level], images[level], masks[level])
               for level in reversed(range(options.levels))]
     if options.prefilter and options.polish:
-        # Blurring does not commute with a warp that is not a translation, so the optimum of
-        # the pre-blurred images sits a little (0.05-0.6 px) off the true one. The polish
-        # blurs the image after warping it, in the template's frame, as the template was
-        # blurred: the two then match exactly at the true corners whatever the warp, and the
-        # blur still averages the noise (an unfiltered last solve removed the bias too, but on
-        # noisy images its optimum moved ~0.5 px, towards the half-pixel shifts where bilinear
-        # interpolation averages the noise away).
-        stages.append((0, templates[0], raw_image, masks[0], True))
+        # Blurring does not commute with a warp that is not a translation, so the blurred
+        # optimum sits a little (~0.05 px) off the true one: a last solve on the unfiltered
+        # finest level, started right beside its optimum, removes that bias.
+        stages.append((0, raw_template, raw_image, raw_mask))
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
     y = corners
     num_steps, level_success = [], []
-    for k, (level, t, img, m, blur_warped) in enumerate(stages):
+    for k, (level, t, img, m) in enumerate(stages):
         residual = LevelResidual(level, height, width, options.loss, options.robust,
-                                 options.robust_scale, blur_warped)
+                                 options.robust_scale)
         data = LevelData(
             template=t.reshape(-1, channels),
             mask=m.reshape(-1),
@@ -238,8 +234,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         num_steps.append(sol.stats["num_steps"])
         level_success.append((sol.result == optx.RESULTS.successful) & finite)
 
-    # residual and data of the last solve (the finest level) are the last ones built; both
-    # corner sets in one warp
+    # residual and data of the last solve (the finest level, unfiltered with `polish`) are the
+    # last ones built; both corner sets in one warp
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         jnp.stack([corners, y]), data)
     initial_loss, loss = losses[0], losses[1]
@@ -251,7 +247,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         homography=quad_to_quad(template_corners((height, width), refined.dtype), refined),
         loss=jnp.where(accepted, loss, initial_loss),
         initial_loss=initial_loss,
-        # at the finest level: the blurred solve, or the polish after it
+        # at the finest level: the blurred solve, or the unfiltered one after it
         success=accepted & jnp.any(jnp.stack(level_success[options.levels - 1:])),
         num_steps=jnp.stack(num_steps),
         level_success=jnp.stack(level_success),
@@ -321,12 +317,10 @@ def refine_corners(
     - `prefilter`: blur the finest level too (the pyramid's 5-tap binomial kernel, as ECC's
       `gaussFiltSize=5`), which keeps noisy images from stalling the solver; its outer template
       pixels are then down-weighted as at the coarse levels. A blur does not commute with a
-      perspective warp, so the optimum of the blurred images is slightly biased (0.05–0.6 px
-      seen).
-    - `polish`: with `prefilter`, a last solve at the finest level, started from the blurred
-      optimum, that compares the blurred template with the image warped first and blurred
-      after, in the template's frame: unbiased under any warp, and as robust to noise as the
-      blurred solve.
+      perspective warp, so the blurred optimum is slightly biased (0.05–0.6 px seen).
+    - `polish`: with `prefilter`, a last solve on the unfiltered finest level, started from the
+      blurred optimum, removes that bias. On noisy images it fits the noise instead (median
+      0.46–0.51 px against 0.13 px without it, `bench/RESULTS.md`): pass `polish=False` there.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
@@ -386,7 +380,7 @@ def refine_corners(
     coarse_solver = None
     if solver is None:
         solver = default_solver(dtype, rtol, atol)
-        # coarse levels only need to bring the corners into the next level's basin
+        # the solves before the last only need to bring the corners into the next one's basin
         coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
                                        solver.atol * _COARSE_TOLERANCE_FACTOR)
     elif rtol is not None or atol is not None:
