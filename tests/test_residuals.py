@@ -1,0 +1,65 @@
+"""The level residual's custom JVP (a dense Jacobian formed once) agrees with JAX's own
+differentiation of the same residual: w.r.t. the corners (both losses, a robust kernel, a start
+partly outside the image) and w.r.t. the data (the implicit adjoint's tangents).
+
+Kept fast: a 16-px template on a 40-px image, float64.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from persp_jax._residuals import LevelData, LevelResidual
+from persp_jax.refine import _level_grid
+
+RNG = np.random.default_rng(0)
+IMAGE = jnp.asarray(RNG.random((40, 40, 2)))
+S = 16
+DATA = LevelData(
+    template=jnp.asarray(RNG.random((S * S, 2))),
+    mask=jnp.asarray(RNG.random(S * S)),
+    grid=_level_grid(S, S, 0, jnp.float64),
+    image=IMAGE,
+)
+INSIDE = jnp.asarray([[10.3, 9.8], [26.1, 10.4], [25.7, 27.2], [9.6, 26.5]])
+PARTLY_OUTSIDE = INSIDE + jnp.asarray([20.0, 3.0])
+
+
+@pytest.mark.parametrize("loss, robust", [("ssd", None), ("zncc", "charbonnier")])
+def test_jacobian_matches_autodiff(loss, robust):
+    residual = LevelResidual(0, S, S, loss, robust, 0.02)
+    ours = jax.jit(residual.value_and_jacobian)
+    plain = jax.jit(lambda y: (residual.plain(y, DATA), jax.jacfwd(residual.plain)(y, DATA)))
+    # the custom JVP answers corner tangents from that matrix
+    jvp = jax.jit(lambda y, t: jax.jvp(lambda y: residual(y, DATA), (y,), (t,))[1])
+    t = jnp.asarray(RNG.normal(size=(4, 2)))
+    for corners in (INSIDE, PARTLY_OUTSIDE):
+        r, jac_t = ours(corners, DATA)
+        r_plain, jac = plain(corners)
+        expected = jac.reshape(r.size, 8).T
+        np.testing.assert_allclose(r, r_plain, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(jac_t, expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(jvp(corners, t), t.reshape(-1) @ expected, rtol=1e-9,
+                                   atol=1e-12)
+
+
+def test_data_tangents_match_autodiff():
+    residual = LevelResidual(0, S, S, "zncc", None, 0.02)
+    t_image = jnp.asarray(RNG.normal(size=IMAGE.shape))
+    t_data = jax.tree.map(jnp.zeros_like, DATA)
+    t_data = LevelData(template=t_data.template, mask=t_data.mask, grid=t_data.grid,
+                       image=t_image)
+    t_y = jnp.asarray(RNG.normal(size=(4, 2)))
+    _, ours = jax.jit(lambda *a: jax.jvp(residual, a[:2], a[2:]))(INSIDE, DATA, t_y, t_data)
+    _, plain = jax.jit(lambda *a: jax.jvp(residual.plain, a[:2], a[2:]))(INSIDE, DATA, t_y,
+                                                                          t_data)
+    np.testing.assert_allclose(ours, plain, rtol=1e-9, atol=1e-12)
+
+    # reverse mode w.r.t. the image (transposing the data JVP)
+    def gradient(fn):
+        return jax.jit(jax.grad(lambda img: jnp.sum(fn(INSIDE, LevelData(
+            DATA.template, DATA.mask, DATA.grid, img)) ** 2)))(IMAGE)
+
+    grad, expected = gradient(residual), gradient(residual.plain)
+    np.testing.assert_allclose(grad, expected, rtol=1e-9, atol=1e-12)
