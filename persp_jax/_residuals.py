@@ -17,15 +17,16 @@ its step acceptance and the implicit adjoint consistent with the loss (a smoothe
 as in Lucas–Kanade, converged to a point that is not the loss minimum where residuals stay
 non-zero, and the solver then stalled rejecting steps).
 
-`LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as a dense `N × 8`
-matrix (8 forward-mode columns sharing one primal pass), and answers every tangent with a
-matrix-vector product. optimistix linearises the residual at every step and then applies the
+`LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as a dense matrix
+(8 forward-mode columns sharing one primal pass, kept as `8 × N`), and answers every tangent with
+a matrix-vector product. optimistix linearises the residual at every step and then applies the
 linearisation many times (8 columns to materialise it for the normal equations, the predicted
 reduction of the trust region, ...): with JAX's own linearisation each application re-ran the
 per-pixel tangent arithmetic of the warp, the sampling and the loss, and it closed over a dozen
 per-pixel intermediates carried through the solver's loop; the dense matrix makes each application
-a small matmul (measured 7x faster per step at 128 px). Tangents of the data (template, image,
-mask: the implicit adjoint's) go through the plain residual's JVP, only when they are non-zero.
+a small matmul (20 steps at the finest level of a 128-px template: 290 -> 40 ms). Tangents of the
+data (template, image, mask: the implicit adjoint's) go through the plain residual's JVP, only when
+they are non-zero.
 """
 
 from __future__ import annotations

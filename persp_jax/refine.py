@@ -98,10 +98,9 @@ class _NormalEquationsDescent(optx.AbstractDescent):
     The step solves `(JᵀJ + λI) δ = Jᵀr`, `λ = 1 / step_size`, as optimistix's
     `DampedNewtonDescent` with `lineax.Normal(lineax.Cholesky())` does, but `JᵀJ` (8×8) and
     `Jᵀr` are computed in `query`, when a point is accepted, and only they are kept in the
-    descent's state. optimistix's own descent keeps the whole `N × 8` Jacobian there and forms the
-    normal equations again at every step, rejected ones included; under `jax.vmap` its while loop
-    then selects and copies that Jacobian per element and step, which made a vmapped batch slower
-    per item than single calls.
+    descent's state. optimistix's own descent keeps a second copy of the whole `N × 8` Jacobian
+    there (carried and, under `jax.vmap`, selected through the solver's loop) and materialises it
+    and forms the normal equations again at every step, rejected ones included.
 
     Everything is computed in the residuals' dtype: optimistix 0.1 creates the step size in JAX's
     default float dtype, which with x64 enabled would otherwise turn a float32 problem float64.
