@@ -35,7 +35,8 @@ from jaxtyping import Float
 
 from ._checks import check_choice
 
-__all__ = ["LOSSES", "ROBUST", "photometric_residuals", "robust_residual"]
+__all__ = ["LOSSES", "ROBUST", "photometric_residuals", "pixel_residuals", "residual_statistics",
+           "robust_residual"]
 
 LOSSES = ("ssd", "zncc")
 ROBUST = (None, "charbonnier", "huber")
@@ -107,19 +108,61 @@ def photometric_residuals(
     """
     check_choice(loss, "loss", LOSSES)
     check_choice(robust, "robust", ROBUST)
-    mask2 = jnp.square(mask)
-    own = jnp.maximum(jnp.sum(mask2), 1.0)
-    w2 = mask2 * jnp.square(valid)
+    stats = residual_statistics(template, warped, mask, valid, loss=loss)
+    return pixel_residuals(template, warped, mask, valid, stats, loss=loss, robust=robust,
+                           robust_scale=robust_scale)
+
+
+def residual_statistics(
+    template: Float[Array, "N C"],
+    warped: Float[Array, "N C"],
+    mask: Float[Array, " N"],
+    valid: Float[Array, " N"],
+    *,
+    loss: str = "ssd",
+) -> tuple[Array, ...]:
+    """The sums over all pixels that `photometric_residuals` depends on through `warped` and
+    `valid`: the weight inside the image `()`, and for `"zncc"` the template's and the warped
+    values' weighted means and standard deviations `(C,)` each. Everything else is per pixel
+    (`pixel_residuals`), which is what lets `_residuals` apply the chain rule in closed form.
+    """
+    check_choice(loss, "loss", LOSSES)
+    w2 = jnp.square(mask) * jnp.square(valid)
     inside = jnp.maximum(jnp.sum(w2), 1.0)
-    channels = template.shape[-1]
+    if loss == "ssd":
+        return (inside,)
     # the template's plain mean: a constant shift near both images' means
     shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
+    return (inside, *_weighted_stats(template, w2, inside, shift),
+            *_weighted_stats(warped, w2, inside, shift))
+
+
+def pixel_residuals(
+    template: Float[Array, "N C"],
+    warped: Float[Array, "N C"],
+    mask: Float[Array, " N"],
+    valid: Float[Array, " N"],
+    stats: tuple[Array, ...],
+    *,
+    loss: str = "ssd",
+    robust: str | None = None,
+    robust_scale: float = 0.02,
+) -> Float[Array, " N*C"]:
+    """`photometric_residuals` given `stats = residual_statistics(...)`: residual `(i, c)`
+    depends on `warped[i, c]` and `valid[i]` only, besides `stats` (and the template and mask).
+    """
+    check_choice(loss, "loss", LOSSES)
+    check_choice(robust, "robust", ROBUST)
+    mask2 = jnp.square(mask)
+    own = jnp.maximum(jnp.sum(mask2), 1.0)
+    inside = stats[0]
+    channels = template.shape[-1]
     if loss == "ssd":
+        shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
         _, t_std = _weighted_stats(template, mask2, own, shift)
         error = (warped - template) / t_std
     else:
-        t_mean, t_std = _weighted_stats(template, w2, inside, shift)
-        v_mean, v_std = _weighted_stats(warped, w2, inside, shift)
+        t_mean, t_std, v_mean, v_std = stats[1:]
         error = (warped - v_mean) / v_std - (template - t_mean) / t_std
     error = robust_residual(error, robust, robust_scale)
     scale = mask * valid * jnp.sqrt(own / (inside * channels))
