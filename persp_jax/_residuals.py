@@ -9,18 +9,19 @@ level-0 corners), so at every level the Jacobian has the scale of that level's p
 damping and tolerances of the solver mean the same thing at every level.
 
 Jacobian. A Gauss–Newton solver needs `∂r/∂y`, `N × 8`: by the chain rule the image gradient at
-the warped positions times `∂(warped position)/∂y`. `sampling.sample`'s custom JVP gives the first
-factor from the very taps the value was computed from (one gather serves value and derivative: the
-exact derivative of the bilinear interpolant), and the second is elementwise arithmetic on the 3×3
-homography. Being the exact derivative of the residual, it keeps the Levenberg–Marquardt model,
-its step acceptance and the implicit adjoint consistent with the loss (a smoothed image gradient,
-as in Lucas–Kanade, converged to a point that is not the loss minimum where residuals stay
-non-zero, and the solver then stalled rejecting steps).
+the warped positions times `∂(warped position)/∂y`. `sampling.sample_with_gradient` gives the
+first factor from the very taps the value was computed from (one gather serves value and
+derivative: the exact derivative of the bilinear interpolant, as `sample`'s custom JVP), and the
+second is elementwise arithmetic on the 3×3 homography. Being the exact derivative of the
+residual, it keeps the Levenberg–Marquardt model, its step acceptance and the implicit adjoint
+consistent with the loss (a smoothed image gradient, as in Lucas–Kanade, converged to a point
+that is not the loss minimum where residuals stay non-zero, and the solver then stalled
+rejecting steps).
 
 `LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as a dense matrix
 (kept as `8 × N`; `value_and_jacobian` applies the chain rule in closed form: per-pixel image and
-loss derivatives from 2 tangents, the loss's global sums by reverse mode, and the homography's
-`9 × 8` Jacobian, joined by matmuls), and answers every tangent with a matrix-vector product.
+loss derivatives, the loss's global sums by reverse mode, and the homography's `9 × 8` Jacobian,
+joined by matmuls), and answers every tangent with a matrix-vector product.
 optimistix linearises the residual at every step and then applies the
 linearisation many times (8 columns to materialise it for the normal equations, the predicted
 reduction of the trust region, ...): with JAX's own linearisation each application re-ran the
@@ -29,6 +30,11 @@ per-pixel intermediates carried through the solver's loop; the dense matrix make
 a small matmul (20 steps at the finest level of a 128-px template: 290 -> 40 ms). Tangents of the
 data (template, image, mask: the implicit adjoint's) go through the plain residual's JVP, only when
 they are non-zero.
+
+Speed on XLA:CPU (`_xla.py`): the template's own statistics are computed once per level
+(`level_data`), the per-pixel samples and the per-residual coefficients are materialised once each,
+and the loss's sums read their operand through `before_reduction`. Together (with the tests'
+float64 agreement unchanged) one Jacobian of a 128-px template went from 1.9 to 1.1 ms.
 """
 
 from __future__ import annotations
@@ -42,9 +48,10 @@ import jax.numpy as jnp
 from jax import Array
 from jax.custom_derivatives import SymbolicZero
 
-from .losses import photometric_residuals, pixel_residuals, residual_statistics
+from ._xla import before_reduction, materialised
+from .losses import pixel_residuals, residual_statistics, template_statistics
 from .pyramid import from_level, to_level
-from .sampling import sample
+from .sampling import sample, sample_with_gradient
 from .synthesis import quad_to_quad, transform_points
 from .warp import template_corners
 
@@ -65,12 +72,20 @@ class LevelData(eqx.Module):
     - `template`: template values at this level, `(N, C)`; `mask`: their mask, `(N,)`.
     - `grid`: where those pixels are, in level-0 template pixels, `(N, 2)`.
     - `image`: this level's image, `(H_l, W_l, C)`.
+    - `template_stats`: `losses.template_statistics(template, mask)`, computed once per level
+      (`level_data`) rather than at every residual evaluation.
     """
 
     template: Array
     mask: Array
     grid: Array
     image: Array
+    template_stats: tuple[Array, Array]
+
+
+def level_data(template: Array, mask: Array, grid: Array, image: Array) -> LevelData:
+    """`LevelData` with its template statistics."""
+    return LevelData(template, mask, grid, image, template_statistics(template, mask))
 
 
 class LevelResidual(eqx.Module):
@@ -92,32 +107,12 @@ class LevelResidual(eqx.Module):
         corners = from_level(y, self.level)
         return quad_to_quad(template_corners((self.height, self.width), corners.dtype), corners)
 
-    def positions(self, y: Array, data: LevelData) -> tuple[Array, Array, Array, Array, Array]:
-        """Where the template pixels land, in this level's pixels: `x`, `y` `(N,)`; whether
-        they have a finite image `(N,)`; the derivative of `(x, y)` w.r.t. the homography's 9
-        entries, `(2, 9, N)`; and the homography's `9 × 8` Jacobian w.r.t. the flattened `y`
-        (one per problem: their product is the `2 × 8` derivative of each position)."""
-        homography = self.homography(y)
-        points, finite = transform_points(homography, data.grid, return_valid=True)
-        d_h = jax.jacfwd(self.homography)(y).reshape(9, y.size)
-        # d(H·g) = dH·g, and the perspective divide of `transform_points` (by `w` where finite,
-        # by 1 elsewhere): d(p/w) = (d p - (p/w) d w) / w
-        u, v = data.grid[:, 0], data.grid[:, 1]
-        w = jnp.where(finite, homography[2, 0] * u + homography[2, 1] * v + homography[2, 2], 1.0)
-        g = jnp.stack([u, v, jnp.ones_like(u)]) * (0.5 ** self.level / w)  # (3, N)
-        zero = jnp.zeros_like(g)
-        x0, y0 = (jnp.where(finite, p, 0.0) for p in points.T)
-        d_points = jnp.stack([jnp.concatenate([g, zero, -x0 * g]),
-                              jnp.concatenate([zero, g, -y0 * g])])
-        points = to_level(points, self.level)
-        return points[:, 0], points[:, 1], finite, d_points, d_h
-
-    def sampled(self, x: Array, y: Array, finite: Array, data: LevelData) -> tuple[Array, Array]:
-        """The image values at the level positions `x`, `y` `(N, C)`, and their validity `(N,)`."""
+    def validity(self, x: Array, y: Array, finite: Array, data: LevelData) -> Array:
+        """The samples' validity `(N,)` at the level positions `x`, `y`: 0 outside the image (or
+        where the position is not finite), ramping to 1 over `_BORDER_RAMP` inside it."""
         height, width = data.image.shape[:2]
-        inside = (_ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y))
-        values, _ = sample(data.image, x, y, padding="border")
-        return values, jnp.where(finite, inside, 0.0)
+        inside = _ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y)
+        return jnp.where(finite, inside, 0.0)
 
     def warped(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The image values where the template pixels land `(N, C)`, and their validity `(N,)`.
@@ -126,8 +121,9 @@ class LevelResidual(eqx.Module):
         so the Jacobian's scale, and the solver's tolerances on `y`, are those of the level.
         """
         points, finite = transform_points(self.homography(y), data.grid, return_valid=True)
-        points = to_level(points, self.level)
-        return self.sampled(points[:, 0], points[:, 1], finite, data)
+        x, y_pos = to_level(points, self.level).T
+        values, _ = sample(data.image, x, y_pos, padding="border")
+        return values, self.validity(x, y_pos, finite, data)
 
     def __call__(self, y: Array, data: LevelData) -> Array:
         """The residuals `(N·C,)`, differentiable w.r.t. `y` through the dense Jacobian."""
@@ -135,32 +131,59 @@ class LevelResidual(eqx.Module):
 
     def plain(self, y: Array, data: LevelData) -> Array:
         """The residuals `(N·C,)`, differentiated by JAX's own rules."""
-        values, valid = self.warped(y, data)
-        return photometric_residuals(data.template, values, data.mask, valid, loss=self.loss,
-                                     robust=self.robust, robust_scale=self.robust_scale)
+        return self.residuals(*self.warped(y, data), data)
+
+    def residuals(self, values: Array, valid: Array, data: LevelData) -> Array:
+        """The residuals `(N·C,)` of the image values `values` `(N, C)` with validity `valid`."""
+        stats = residual_statistics(data.template, values, data.mask, valid, loss=self.loss)
+        return pixel_residuals(data.template, values, data.mask, valid, stats,
+                               data.template_stats, loss=self.loss, robust=self.robust,
+                               robust_scale=self.robust_scale)
 
     def value_and_jacobian(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The residuals `(M,)` and their Jacobian w.r.t. the flattened `y`, transposed: `(8, M)`
         (the layout the columns are assembled in; `(M, 8)` cost XLA:CPU a transpose).
 
         The chain rule in closed form, split at the warped positions and at the loss's sums:
-        `positions` gives the `2 × 8` derivative of each pixel's position (from the homography's
-        `9 × 8` Jacobian); the sampling and the ramp are per pixel, so 2 tangents (`x`, `y`)
-        give their derivatives; the loss is per pixel given its few sums (`residual_statistics`),
-        whose own derivatives are a reverse pass each. The 8 columns are then a matmul and
-        elementwise products, with no per-column pass of the sampling or the loss."""
-        x, y_pos, finite, d_points, d_h = self.positions(y, data)
-        options = {"loss": self.loss}
-        pixel = functools.partial(pixel_residuals, loss=self.loss, robust=self.robust,
+
+        - a position `p = (H·g)/w` (`g` the template pixel) moves with the homography's 9
+          entries as `∂x/∂H = (g, 0, -x g)/w`, `∂y/∂H = (0, g, -y g)/w`, and with `y` through
+          the homography's `9 × 8` Jacobian (one per problem);
+        - the sample and its validity are per pixel: `sample_with_gradient` gives the sample's
+          derivatives from the taps of its value, a JVP per axis the validity's;
+        - the loss is per pixel given its few sums (`residual_statistics`), whose own
+          derivatives are a reverse pass each.
+
+        The 9 rows of `∂r/∂H` are then elementwise products and one small matmul, and the
+        result one `(8 × 9) · (9 × M)` matmul: no per-column pass of the sampling or the loss.
+        """
+        homography = self.homography(y)
+        d_h = jax.jacfwd(self.homography)(y).reshape(9, y.size)
+        points, finite = transform_points(homography, data.grid, return_valid=True)
+        u, v = data.grid[:, 0], data.grid[:, 1]
+        # the perspective divide of `transform_points`: by `w` where finite, by 1 elsewhere
+        w = jnp.where(finite, homography[2, 0] * u + homography[2, 1] * v + homography[2, 2], 1.0)
+        x0, y0 = (jnp.where(finite, p, 0.0) for p in points.T)
+        per_w = 0.5 ** self.level / w  # level pixels per unit of H·g
+        x, y_pos = to_level(points, self.level).T
+        values, d_values_x, d_values_y = sample_with_gradient(data.image, x, y_pos)
+        valid, d_valid_x = jax.jvp(lambda x: self.validity(x, y_pos, finite, data), (x,),
+                                   (jnp.ones_like(x),))
+        d_valid_y = jax.jvp(lambda y_pos: self.validity(x, y_pos, finite, data), (y_pos,),
+                            (jnp.ones_like(x),))[1]
+        # every per-pixel quantity below as one buffer: XLA:CPU otherwise recomputes the
+        # sampling (its gathers included) inside each consumer
+        c = values.shape[-1]
+        state = materialised(jnp.concatenate([
+            values.T, d_values_x.T, d_values_y.T, jnp.stack([valid, d_valid_x, d_valid_y])]))
+        values, d_values = state[:c].T, jnp.stack([state[c:2 * c].T, state[2 * c:3 * c].T])
+        valid, d_valid = state[3 * c], state[3 * c + 1:]
+
+        pixel = functools.partial(pixel_residuals, template_stats=data.template_stats,
+                                  loss=self.loss, robust=self.robust,
                                   robust_scale=self.robust_scale)
-        (values, valid), lin_sampled = jax.linearize(
-            lambda x, y: self.sampled(x, y, finite, data), x, y_pos)
-        ones, zeros = jnp.ones_like(x), jnp.zeros_like(x)
-        # per-pixel derivatives of (values, valid) w.r.t. x and y: stacked (2, N, C), (2, N)
-        d_values, d_valid = jax.vmap(lin_sampled)(jnp.stack([ones, zeros]),
-                                                  jnp.stack([zeros, ones]))
         stats, vjp_stats = jax.vjp(
-            lambda v, m: residual_statistics(data.template, v, data.mask, m, **options),
+            lambda v, m: residual_statistics(data.template, v, data.mask, m, loss=self.loss),
             values, valid)
         r, lin_pixel = jax.linearize(
             lambda v, m: pixel(data.template, v, data.mask, m, stats), values, valid)
@@ -172,25 +195,25 @@ class LevelResidual(eqx.Module):
         g_values, g_valid = jax.vmap(lambda e: vjp_stats(unravel(e)))(basis)
         d_stats_d_points = (jnp.sum(g_values[:, None] * d_values[None], axis=-1)
                             + g_valid[:, None] * d_valid[None])
-        # the sums' derivatives w.r.t. H, (P, 9), and the residuals' w.r.t. the sums, (P, M)
-        d_stats = jnp.sum(d_stats_d_points[:, 0, None] * d_points[0]
-                          + d_stats_d_points[:, 1, None] * d_points[1], axis=-1)
+        # ... and w.r.t. H, (P, 9): sums over the pixels, as matmuls with (g/w)ᵀ (N, 3)
+        highest = jax.lax.Precision.HIGHEST
+        g_per_w = jnp.stack([u * per_w, v * per_w, per_w], axis=1)
+        s_x, s_y = d_stats_d_points[:, 0], d_stats_d_points[:, 1]
+        d_stats = jnp.matmul(jnp.concatenate([s_x, s_y, -(s_x * x0 + s_y * y0)]), g_per_w,
+                             precision=highest)  # (3P, 3)
+        d_stats = d_stats.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9)
+        # the residuals' derivatives w.r.t. the sums, (P, M)
         lin_stats = jax.linearize(
             lambda s: pixel(data.template, values, data.mask, valid, s), stats)[1]
         through_stats = jax.vmap(lambda e: lin_stats(unravel(e)))(basis)
-        # the per-residual coefficients through an identity matmul: a dot's result is a buffer,
-        # where XLA:CPU otherwise fuses their whole per-pixel computation (sampling taps, the
-        # loss's derivative) into each of the 9 rows below and recomputes it row by row
-        # (2-5x slower; `lax.optimization_barrier` did not prevent it)
-        coefficients = jnp.concatenate([direct, through_stats])
-        coefficients = jnp.matmul(jnp.eye(coefficients.shape[0], dtype=coefficients.dtype),
-                                  coefficients, precision=jax.lax.Precision.HIGHEST)
-        direct, through_stats = coefficients[:2], coefficients[2:]
+        # the per-residual coefficients as a buffer too: else XLA:CPU fuses their per-pixel
+        # computation (the loss's derivative) into each of the 9 rows below (2-5x slower)
+        coefficients = materialised(jnp.concatenate([direct, through_stats]))
+        d_x, d_y, through_stats = coefficients[0], coefficients[1], coefficients[2:]
         # ∂r/∂H, (9, M): pixel-major residuals, each pixel's position derivative serves its C
-        # channels; then one (8 × 9) · (9 × M) matmul
-        d_x, d_y = (jnp.repeat(d, values.shape[-1], axis=1) for d in d_points)
-        highest = jax.lax.Precision.HIGHEST
-        jac_h = (direct[0] * d_x + direct[1] * d_y
+        # channels
+        g_per_w, x0, y0 = (jnp.repeat(q, c, axis=-1) for q in (g_per_w.T, x0, y0))
+        jac_h = (jnp.concatenate([d_x * g_per_w, d_y * g_per_w, -(d_x * x0 + d_y * y0) * g_per_w])
                  + jnp.matmul(d_stats.T, through_stats, precision=highest))
         return r, jnp.matmul(d_h.T, jac_h, precision=highest)
 
@@ -198,12 +221,12 @@ class LevelResidual(eqx.Module):
         """The loss (`Σ r² / Σ mask²`) and the fraction of the template's weight inside the image,
         from one warp."""
         values, valid = self.warped(y, data)
-        r = photometric_residuals(data.template, values, data.mask, valid, loss=self.loss,
-                                  robust=self.robust, robust_scale=self.robust_scale)
+        r = self.residuals(values, valid, data)
         mask2 = jnp.square(data.mask)
         total = jnp.sum(mask2)
-        loss = jnp.sum(jnp.square(r)) / jnp.maximum(total, 1.0)
-        return loss, jnp.sum(mask2 * jnp.square(valid)) / jnp.maximum(total, 1e-12)
+        loss = jnp.sum(jnp.square(before_reduction(r))) / jnp.maximum(total, 1.0)
+        inside = jnp.sum(before_reduction(mask2 * jnp.square(valid)))
+        return loss, inside / jnp.maximum(total, 1e-12)
 
 
 def _is_zero(t) -> bool:

@@ -34,9 +34,10 @@ from jax import Array
 from jaxtyping import Float
 
 from ._checks import check_choice
+from ._xla import before_reduction
 
 __all__ = ["LOSSES", "ROBUST", "photometric_residuals", "pixel_residuals", "residual_statistics",
-           "robust_residual"]
+           "robust_residual", "template_statistics"]
 
 LOSSES = ("ssd", "zncc")
 ROBUST = (None, "charbonnier", "huber")
@@ -75,8 +76,8 @@ def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tup
     are independent sums that XLA fuses into one pass over the pixels.
     """
     centred = values - shift
-    mean = jnp.sum(w2[:, None] * centred, axis=0) / total
-    mean_square = jnp.sum(w2[:, None] * jnp.square(centred), axis=0) / total
+    mean = jnp.sum(before_reduction(w2[:, None] * centred), axis=0) / total
+    mean_square = jnp.sum(before_reduction(w2[:, None] * jnp.square(centred)), axis=0) / total
     var = jnp.maximum(mean_square - jnp.square(mean), 0.0)
     floor = (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift))
              + jnp.square(_STD_ABS_FLOOR))
@@ -109,8 +110,23 @@ def photometric_residuals(
     check_choice(loss, "loss", LOSSES)
     check_choice(robust, "robust", ROBUST)
     stats = residual_statistics(template, warped, mask, valid, loss=loss)
-    return pixel_residuals(template, warped, mask, valid, stats, loss=loss, robust=robust,
+    return pixel_residuals(template, warped, mask, valid, stats,
+                           template_statistics(template, mask), loss=loss, robust=robust,
                            robust_scale=robust_scale)
+
+
+def template_statistics(template: Float[Array, "N C"], mask: Float[Array, " N"]
+                        ) -> tuple[Array, Array]:
+    """The sums over the template alone that `pixel_residuals` needs: its own weight
+    `K = max(Σ mask², 1)` `()` and its standard deviation under `mask²` `(C,)` (the SSD's unit).
+
+    Constant while the corners change: the refinement computes them once per pyramid level.
+    """
+    mask2 = jnp.square(mask)
+    own = jnp.maximum(jnp.sum(mask2), 1.0)
+    # the template's plain mean: a constant shift near its weighted mean
+    shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
+    return own, _weighted_stats(template, mask2, own, shift)[1]
 
 
 def residual_statistics(
@@ -128,7 +144,7 @@ def residual_statistics(
     """
     check_choice(loss, "loss", LOSSES)
     w2 = jnp.square(mask) * jnp.square(valid)
-    inside = jnp.maximum(jnp.sum(w2), 1.0)
+    inside = jnp.maximum(jnp.sum(before_reduction(w2)), 1.0)
     if loss == "ssd":
         return (inside,)
     # the template's plain mean: a constant shift near both images' means
@@ -143,23 +159,22 @@ def pixel_residuals(
     mask: Float[Array, " N"],
     valid: Float[Array, " N"],
     stats: tuple[Array, ...],
+    template_stats: tuple[Array, Array],
     *,
     loss: str = "ssd",
     robust: str | None = None,
     robust_scale: float = 0.02,
 ) -> Float[Array, " N*C"]:
-    """`photometric_residuals` given `stats = residual_statistics(...)`: residual `(i, c)`
-    depends on `warped[i, c]` and `valid[i]` only, besides `stats` (and the template and mask).
+    """`photometric_residuals` given `stats = residual_statistics(...)` and `template_stats =
+    template_statistics(template, mask)`: residual `(i, c)` depends on `warped[i, c]` and
+    `valid[i]` only, besides the statistics (and the template and mask).
     """
     check_choice(loss, "loss", LOSSES)
     check_choice(robust, "robust", ROBUST)
-    mask2 = jnp.square(mask)
-    own = jnp.maximum(jnp.sum(mask2), 1.0)
+    own, t_std = template_stats
     inside = stats[0]
     channels = template.shape[-1]
     if loss == "ssd":
-        shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
-        _, t_std = _weighted_stats(template, mask2, own, shift)
         error = (warped - template) / t_std
     else:
         t_mean, t_std, v_mean, v_std = stats[1:]

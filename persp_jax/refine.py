@@ -29,7 +29,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._checks import check_choice, check_trailing, compute_dtype
-from ._residuals import LevelData, LevelResidual
+from ._residuals import LevelResidual, level_data
 from .losses import LOSSES, ROBUST
 from .pyramid import (
     MIN_LEVEL_SIZE,
@@ -217,7 +217,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     for k, (level, t, img, m) in enumerate(stages):
         residual = LevelResidual(level, height, width, options.loss, options.robust,
                                  options.robust_scale)
-        data = LevelData(
+        data = level_data(
             template=t.reshape(-1, channels),
             mask=m.reshape(-1),
             grid=_level_grid(t.shape[0], t.shape[1], level, dtype),

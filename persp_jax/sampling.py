@@ -48,7 +48,7 @@ from jaxtyping import ArrayLike, Bool, Float, Shaped
 
 from ._checks import check_choice, compute_dtype
 
-__all__ = ["MODES", "PADDINGS", "sample", "sampling_dtypes"]
+__all__ = ["MODES", "PADDINGS", "sample", "sample_with_gradient", "sampling_dtypes"]
 
 MODES = ("bilinear", "nearest", "bicubic")
 PADDINGS = ("zeros", "border", "reflection", "fill")
@@ -344,7 +344,7 @@ def _channel_products(derivative: Array, tangent: Array) -> Array:
 
 
 # ---------------------------------------------------------------------------------------------
-# Public entry point
+# Public entry points
 # ---------------------------------------------------------------------------------------------
 
 
@@ -437,3 +437,22 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
             f"`fill_value` must be a scalar or have shape ({channels},), got shape {fill.shape}"
         )
     return jnp.broadcast_to(fill, (channels,))
+
+
+def sample_with_gradient(image: Float[Array, "H W C"], x: Float[Array, "*S"], y: Float[Array, "*S"],
+                         *, mode: Mode = "bilinear", padding: Padding = "border"
+                         ) -> tuple[Array, Array, Array]:
+    """The sample of `sample` and its derivatives w.r.t. `x` and `y`, from one set of taps:
+    `(values, d/dx, d/dy)`, each `S + (C,)`.
+
+    For callers that assemble a Jacobian themselves (the refinement's residuals). `image` must
+    already be `(H, W, C)` in the coordinates' float dtype; `padding` is `"zeros"`, `"border"`
+    or `"reflection"`. The derivatives are the ones `sample`'s JVP uses (from the right at
+    integer positions, 0 where clipped, 0 for `"nearest"`).
+    """
+    check_choice(mode, "mode", MODES)
+    check_choice(padding, "padding", PADDINGS[:3])
+    if mode == "nearest":  # piecewise constant
+        value = _interpolate(image, x, y, mode, padding, derivative=False)[0]
+        return value, jnp.zeros_like(value), jnp.zeros_like(value)
+    return _interpolate(image, x, y, mode, padding, derivative=True)

@@ -5,18 +5,20 @@ partly outside the image) and w.r.t. the data (the implicit adjoint's tangents).
 Kept fast: a 16-px template on a 40-px image, float64.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from persp_jax._residuals import LevelData, LevelResidual
+from persp_jax._residuals import LevelResidual, level_data
 from persp_jax.refine import _level_grid
 
 RNG = np.random.default_rng(0)
 IMAGE = jnp.asarray(RNG.random((40, 40, 2)))
 S = 16
-DATA = LevelData(
+DATA = level_data(
     template=jnp.asarray(RNG.random((S * S, 2))),
     mask=jnp.asarray(RNG.random(S * S)),
     grid=_level_grid(S, S, 0, jnp.float64),
@@ -26,7 +28,8 @@ INSIDE = jnp.asarray([[10.3, 9.8], [26.1, 10.4], [25.7, 27.2], [9.6, 26.5]])
 PARTLY_OUTSIDE = INSIDE + jnp.asarray([20.0, 3.0])
 
 
-@pytest.mark.parametrize("loss, robust", [("ssd", None), ("zncc", "charbonnier")])
+@pytest.mark.parametrize("loss, robust", [("ssd", None), ("ssd", "huber"), ("zncc", None),
+                                          ("zncc", "charbonnier")])
 def test_jacobian_matches_autodiff(loss, robust):
     residual = LevelResidual(0, S, S, loss, robust, 0.02)
     ours = jax.jit(residual.value_and_jacobian)
@@ -47,9 +50,7 @@ def test_jacobian_matches_autodiff(loss, robust):
 def test_data_tangents_match_autodiff():
     residual = LevelResidual(0, S, S, "zncc", None, 0.02)
     t_image = jnp.asarray(RNG.normal(size=IMAGE.shape))
-    t_data = jax.tree.map(jnp.zeros_like, DATA)
-    t_data = LevelData(template=t_data.template, mask=t_data.mask, grid=t_data.grid,
-                       image=t_image)
+    t_data = dataclasses.replace(jax.tree.map(jnp.zeros_like, DATA), image=t_image)
     t_y = jnp.asarray(RNG.normal(size=(4, 2)))
     _, ours = jax.jit(lambda *a: jax.jvp(residual, a[:2], a[2:]))(INSIDE, DATA, t_y, t_data)
     _, plain = jax.jit(lambda *a: jax.jvp(residual.plain, a[:2], a[2:]))(INSIDE, DATA, t_y,
@@ -58,7 +59,7 @@ def test_data_tangents_match_autodiff():
 
     # reverse mode w.r.t. the image (transposing the data JVP)
     def gradient(fn):
-        return jax.jit(jax.grad(lambda img: jnp.sum(fn(INSIDE, LevelData(
+        return jax.jit(jax.grad(lambda img: jnp.sum(fn(INSIDE, level_data(
             DATA.template, DATA.mask, DATA.grid, img)) ** 2)))(IMAGE)
 
     grad, expected = gradient(residual), gradient(residual.plain)
