@@ -54,9 +54,13 @@ _DEFAULT_TOLERANCES = {
     jnp.dtype(jnp.float64): (1e-8, 1e-6),
 }
 _DEFAULT_MAX_STEPS = 40
-# With the default solver, every solve but the last uses tolerances this much looser: they only
-# need to bring the corners well inside the next solve's basin.
-_COARSE_TOLERANCE_FACTOR = 10.0
+# With the default solver, every solve but the last uses looser tolerances: the coarser pyramid
+# levels only need to bring the corners well inside the next level's basin (their steps are
+# cheap, but each solve's last few steps gain little); a blurred finest level followed by the
+# polish gets closer, as the polish's steps cost as much and converge no faster. 128 px, σ = 4:
+# 100x/10x take 11.2 ms, against 13.1 ms for 10x/10x, with the same convergence.
+_COARSE_TOLERANCE_FACTOR = 100.0
+_PREPOLISH_TOLERANCE_FACTOR = 10.0
 
 
 class RefineResult(eqx.Module):
@@ -178,7 +182,7 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
-def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
+def _refine(template, image, corners, mask, solver, coarse_solvers, options: _Options
             ) -> RefineResult:
     # the conversions happen here, compiled, rather than as eager operations in
     # `refine_corners`, whose dispatch cost ~1 ms per call
@@ -223,8 +227,10 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
             grid=_level_grid(t.shape[0], t.shape[1], level, dtype),
             image=img,
         )
-        level_solver = (solver if k == len(stages) - 1 or coarse_solver is None
-                        else coarse_solver)
+        if k == len(stages) - 1 or coarse_solvers is None:
+            level_solver = solver
+        else:
+            level_solver = coarse_solvers[0] if level > 0 else coarse_solvers[1]
         sol = optx.least_squares(residual, level_solver, to_level(y, level), args=data,
                                  max_steps=options.max_steps, throw=False, adjoint=adjoint)
         finite = jnp.all(jnp.isfinite(sol.value))
@@ -376,15 +382,16 @@ def refine_corners(
         if tuple(m.shape) != (height, width):
             raise ValueError(f"`mask` must have the template's shape {(height, width)}, got "
                              f"{tuple(m.shape)}")
-    coarse_solver = None
+    coarse_solvers = None
     if solver is None:
         solver = default_solver(dtype, rtol, atol)
-        # the solves before the last only need to bring the corners into the next one's basin
-        coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
-                                       solver.atol * _COARSE_TOLERANCE_FACTOR)
+        # the solves before the last: the coarser levels', and a blurred finest level's
+        coarse_solvers = tuple(default_solver(dtype, solver.rtol * factor, solver.atol * factor)
+                               for factor in (_COARSE_TOLERANCE_FACTOR,
+                                              _PREPOLISH_TOLERANCE_FACTOR))
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
     options = _Options(dtype, levels, loss, robust, float(robust_scale), max_steps,
                        float(min_coverage), bool(prefilter), bool(polish))
-    return _refine_jit(t, img, c, m, solver, coarse_solver, options)
+    return _refine_jit(t, img, c, m, solver, coarse_solvers, options)

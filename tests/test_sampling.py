@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from jax.test_util import check_grads
 
-from persp_jax.sampling import MODES, PADDINGS
+from persp_jax.sampling import MODES, PADDINGS, sample_with_gradient
 from persp_jax.sampling import sample as _sample
 
 # jitted once per (mode, padding): eager dispatch of the many small ops would dominate the runtime
@@ -269,3 +269,21 @@ def test_bad_arguments():
         sample(IMAGE, X, Y, padding="fill", fill_value=np.zeros(2))
     with pytest.raises(TypeError, match="image"):
         sample(IMAGE.astype(complex), X, Y)
+
+
+@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS[:3]))
+def test_sample_with_gradient_matches_the_jvp(mode, padding):
+    # the refinement's Jacobian reads the derivatives from `sample_with_gradient`: they must be
+    # the ones `sample`'s own JVP gives, value included
+    x, y = jnp.asarray(X), jnp.asarray(Y)
+
+    def along(tx, ty):
+        return jax.jvp(lambda x, y: _sample(IMAGE, x, y, mode=mode, padding=padding)[0], (x, y),
+                       (tx, ty))
+
+    ones, zeros = jnp.ones_like(x), jnp.zeros_like(x)
+    (value, d_x), (_, d_y) = along(ones, zeros), along(zeros, ones)
+    ours = jax.jit(sample_with_gradient, static_argnames=("mode", "padding"))(
+        jnp.asarray(IMAGE), x, y, mode=mode, padding=padding)
+    for got, expected in zip(ours, (value, d_x, d_y), strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
