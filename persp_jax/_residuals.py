@@ -142,7 +142,19 @@ class LevelResidual(eqx.Module):
 
     def value_and_jacobian(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The residuals `(M,)` and their Jacobian w.r.t. the flattened `y`, transposed: `(8, M)`
-        (the layout the columns are assembled in; `(M, 8)` cost XLA:CPU a transpose).
+        (the layout the columns are assembled in; `(M, 8)` cost XLA:CPU a transpose)."""
+        r, d_h, jac_h = self.value_and_jacobian_factors(y, data)
+        return r, jnp.matmul(d_h.T, jac_h, precision=jax.lax.Precision.HIGHEST)
+
+    def value_and_jacobian_factors(self, y: Array, data: LevelData
+                                   ) -> tuple[Array, Array, Array]:
+        """The residuals `(M,)` and the two factors of their Jacobian: the homography's w.r.t.
+        the flattened `y`, `(9, 8)`, and the residuals' w.r.t. the homography, transposed,
+        `(9, M)`; the Jacobian is their product.
+
+        Kept apart, the custom JVP applies them right to left: its 8 columns (the normal
+        equations) are then one `(8 × 9) · (9 × M)` product, where the product formed here and
+        multiplied by the identity of the columns' basis cost XLA:CPU two.
 
         The chain rule in closed form, split at the warped positions and at the loss's sums:
 
@@ -215,7 +227,7 @@ class LevelResidual(eqx.Module):
         g_per_w, x0, y0 = (jnp.repeat(q, c, axis=-1) for q in (g_per_w.T, x0, y0))
         jac_h = (jnp.concatenate([d_x * g_per_w, d_y * g_per_w, -(d_x * x0 + d_y * y0) * g_per_w])
                  + jnp.matmul(d_stats.T, through_stats, precision=highest))
-        return r, jnp.matmul(d_h.T, jac_h, precision=highest)
+        return r, d_h, jac_h
 
     def loss_and_coverage(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The loss (`Σ r² / Σ mask²`) and the fraction of the template's weight inside the image,
@@ -245,8 +257,8 @@ def _residual_jvp(residual: LevelResidual, primals, tangents):
         r = residual.plain(y, data)
         t_out = jnp.zeros_like(r)
     else:
-        r, jac_t = residual.value_and_jacobian(y, data)
-        t_out = t_y.reshape(-1) @ jac_t
+        r, d_h, jac_h = residual.value_and_jacobian_factors(y, data)
+        t_out = (d_h @ t_y.reshape(-1)) @ jac_h
     if not all(_is_zero(t) for t in jax.tree.leaves(t_data, is_leaf=_is_zero)):
         # the plain JVP needs every data tangent; the zero ones are cheap to make here
         t_data = jax.tree.map(lambda t, p: jnp.zeros_like(p) if _is_zero(t) else t, t_data, data,
