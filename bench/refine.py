@@ -170,7 +170,8 @@ def bench_kornia(images, rng, trials, size=256, sigma=4.0):
 
     torch.set_num_threads(2)
     print(f"\n## kornia ImageRegistrator ({size} px, σ = {sigma:g}, clean, {trials} trials)")
-    print("| trial | kornia err px | kornia s | ours err px | ours ms | ECC err px | ECC ms |")
+    print("| trial | kornia err px | kornia s | ours err px | ours ms (median of 3) | ECC err px "
+          "| ECC ms |")
     print("|---|---|---|---|---|---|---|")
     ratios = []
     run_ours(Trial(rng, images, size, sigma, "clean"), {})  # compiled before timing
@@ -180,6 +181,10 @@ def bench_kornia(images, rng, trials, size=256, sigma=4.0):
         h0 = cv2.getPerspectiveTransform(src, trial.start).astype(np.float64)
         rectified = cv2.warpPerspective(trial.image, h0, (size, size),
                                         flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+        # ours as the median of 3 calls: single calls of the same trial varied 26-38 ms
+        runs = [run_ours(trial, {}) for _ in range(3)]
+        ours, ours_t = runs[0][0], float(np.median([dt for _, dt in runs]))
+        ecc, ecc_t = run_ecc(trial)
         to_torch = functools.partial(lambda a: torch.from_numpy(a)[None, None])
         registrator = kg.ImageRegistrator("homography")
         t = time.perf_counter()
@@ -190,8 +195,6 @@ def bench_kornia(images, rng, trials, size=256, sigma=4.0):
         residual = np.linalg.inv(norm) @ model.detach().numpy()[0].astype(np.float64) @ norm
         h = h0 @ residual
         corners = cv2.perspectiveTransform(src[None].astype(np.float64), h)[0]
-        ours, ours_t = run_ours(trial, {})
-        ecc, ecc_t = run_ecc(trial)
         ratios.append(kornia_s / ours_t)
         print(f"| {k} | {error(corners, trial.true):.3f} | {kornia_s:.2f} | "
               f"{error(ours, trial.true):.4f} | {1e3 * ours_t:.1f} | {error(ecc, trial.true):.4f}"
