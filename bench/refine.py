@@ -11,10 +11,11 @@ corners), OpenCV's default criteria (50 iterations, eps 1e-3) and gaussFiltSize=
 pre-blur). Variants: clean; noise (σ_n = 0.03 added to template and image independently);
 illumination (image · 1.3 + 0.1; persp_jax uses loss="zncc", ECC is invariant by construction);
 occlusion (a random square of 20 % of the template replaced by noise; persp_jax uses
-robust="charbonnier"). Also: first-call compile time per configuration, the per-item time of a
-jitted, vmapped batch of 64 (against ECC one by one on the same 64), and kornia's
-ImageRegistrator (Adam on L1 over 5 levels) on a few trials: it always starts from the identity, so
-it is given the image rectified by the initial corners and the residual homography is composed back.
+robust="charbonnier"); noise again with polish=False. Also: first-call compile time per
+configuration, the per-item time of a jitted, vmapped batch of 64 (against ECC one by one on the
+same 64), and kornia's ImageRegistrator (Adam on L1 over 5 levels) on a few trials: it always
+starts from the identity, so it is given the image rectified by the initial corners and the
+residual homography is composed back.
 
 Run: python bench/refine.py [--trials 100] [--kornia-trials 3]
 """
@@ -35,8 +36,9 @@ import skimage.data
 import persp_jax as pj
 
 SIGMAS = (1, 2, 4, 8, 12, 16)
-VARIANTS = ("clean", "noise", "illumination", "occlusion")
-OPTIONS = {"clean": {}, "noise": {}, "illumination": {"loss": "zncc"},
+VARIANTS = ("clean", "noise", "illumination", "occlusion", "noise-nopolish")
+OPTIONS = {"clean": {}, "noise": {}, "noise-nopolish": {"polish": False},
+           "illumination": {"loss": "zncc"},
            "occlusion": {"robust": "charbonnier"}}
 MARGIN = 40
 
@@ -61,7 +63,7 @@ class Trial:
         x0 = int(rng.integers(MARGIN, w - size - MARGIN))
         y0 = int(rng.integers(MARGIN, h - size - MARGIN))
         template = image[y0:y0 + size, x0:x0 + size].copy()
-        if variant == "noise":
+        if variant.startswith("noise"):
             template = template + rng.normal(0, 0.03, template.shape).astype(np.float32)
             image = image + rng.normal(0, 0.03, image.shape).astype(np.float32)
         elif variant == "illumination":
