@@ -325,7 +325,8 @@ def refine_corners(
       perspective warp, so the blurred optimum is slightly biased (0.05–0.6 px seen).
     - `polish`: with `prefilter`, a last solve on the unfiltered finest level, started from the
       blurred optimum, removes that bias. On noisy images it fits the noise instead (median
-      0.46–0.51 px against 0.13 px without it, `bench/RESULTS.md`): pass `polish=False` there.
+      0.37–0.50 px against 0.07–0.17 px without it, `bench/RESULTS.md`): pass `polish=False`
+      there.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
