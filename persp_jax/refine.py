@@ -54,13 +54,11 @@ _DEFAULT_TOLERANCES = {
     jnp.dtype(jnp.float64): (1e-8, 1e-6),
 }
 _DEFAULT_MAX_STEPS = 40
-# With the default solver, every solve but the last uses looser tolerances: the coarser pyramid
-# levels only need to bring the corners well inside the next level's basin (their steps are
-# cheap, but each solve's last few steps gain little); a blurred finest level followed by the
-# polish gets closer, as the polish's steps cost as much and converge no faster. 128 px, σ = 4:
-# 100x/10x take 11.2 ms, against 13.1 ms for 10x/10x, with the same convergence.
+# With the default solver, every solve but the last (the coarser pyramid levels') uses
+# tolerances this much looser: they only need to bring the corners well inside the next level's
+# basin, and a solve's last few steps gain little. 128 px, σ = 4: 13.1 ms with 10x, 11.2 ms with
+# 100x, with the same convergence.
 _COARSE_TOLERANCE_FACTOR = 100.0
-_PREPOLISH_TOLERANCE_FACTOR = 10.0
 
 
 class RefineResult(eqx.Module):
@@ -71,10 +69,9 @@ class RefineResult(eqx.Module):
     - `homography`: `(3, 3)`, template pixels -> image pixels, for `corners`.
     - `loss`: the level-0 loss at `corners`; `initial_loss`: at the initial corners. Never
       `loss > initial_loss`.
-    - `success`: a solve at the finest level succeeded, the result is finite, not worse than the
+    - `success`: the finest level's solve succeeded, the result is finite, not worse than the
       start, and at least `min_coverage` of the template lies inside the image.
-    - `num_steps`: solver steps per solve, coarsest level first: `(levels,)`, or `(levels + 1,)`
-      with `prefilter` and `polish`, whose last solve is on the unfiltered finest level.
+    - `num_steps`: solver steps per level, coarsest first: `(levels,)`.
     - `level_success`: whether each of those solves reported success, same shape.
     - `coverage`: the fraction of the (masked) template inside the image at `corners`.
     """
@@ -182,7 +179,7 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
-def _refine(template, image, corners, mask, solver, coarse_solvers, options: _Options
+def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     # the conversions happen here, compiled, rather than as eager operations in
     # `refine_corners`, whose dispatch cost ~1 ms per call
@@ -210,10 +207,12 @@ def _refine(template, image, corners, mask, solver, coarse_solvers, options: _Op
     stages = [(level, templates[level], images[level], masks[level])
               for level in reversed(range(options.levels))]
     if options.prefilter and options.polish:
-        # Blurring does not commute with a warp that is not a translation, so the blurred
-        # optimum sits a little (~0.05 px) off the true one: a last solve on the unfiltered
-        # finest level, started right beside its optimum, removes that bias.
-        stages.append((0, raw_template, raw_image, raw_mask))
+        # Blurring does not commute with a warp that is not a translation, so the optimum on a
+        # blurred finest level sits a little (0.05-0.6 px) off the true one: the finest level is
+        # solved unfiltered, from the blurred coarser levels' result. (A blurred finest solve
+        # before it moved the corners by a fraction of a pixel for a full-size solve: 128 px,
+        # sigma = 4, 11.4 -> 9.8 ms without it, same convergence and error.)
+        stages[-1] = (0, raw_template, raw_image, raw_mask)
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
     y = corners
@@ -227,10 +226,8 @@ def _refine(template, image, corners, mask, solver, coarse_solvers, options: _Op
             grid=_level_grid(t.shape[0], t.shape[1], level, dtype),
             image=img,
         )
-        if k == len(stages) - 1 or coarse_solvers is None:
-            level_solver = solver
-        else:
-            level_solver = coarse_solvers[0] if level > 0 else coarse_solvers[1]
+        level_solver = (solver if k == len(stages) - 1 or coarse_solver is None
+                        else coarse_solver)
         sol = optx.least_squares(residual, level_solver, to_level(y, level), args=data,
                                  max_steps=options.max_steps, throw=False, adjoint=adjoint)
         finite = jnp.all(jnp.isfinite(sol.value))
@@ -239,8 +236,8 @@ def _refine(template, image, corners, mask, solver, coarse_solvers, options: _Op
         num_steps.append(sol.stats["num_steps"])
         level_success.append((sol.result == optx.RESULTS.successful) & finite)
 
-    # residual and data of the last solve (the finest level, unfiltered with `polish`) are the
-    # last ones built; both corner sets in one warp
+    # residual and data of the last solve (the finest level) are the last ones built; both
+    # corner sets in one warp
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         jnp.stack([corners, y]), data)
     initial_loss, loss = losses[0], losses[1]
@@ -252,8 +249,7 @@ def _refine(template, image, corners, mask, solver, coarse_solvers, options: _Op
         homography=quad_to_quad(template_corners((height, width), refined.dtype), refined),
         loss=jnp.where(accepted, loss, initial_loss),
         initial_loss=initial_loss,
-        # at the finest level: the blurred solve, or the unfiltered one after it
-        success=accepted & jnp.any(jnp.stack(level_success[options.levels - 1:])),
+        success=accepted & level_success[-1],
         num_steps=jnp.stack(num_steps),
         level_success=jnp.stack(level_success),
         coverage=jnp.where(accepted, coverages[1], coverages[0]),
@@ -319,14 +315,14 @@ def refine_corners(
     - `solver`: any optimistix least-squares solver or minimiser; default
       `default_solver(dtype, rtol, atol)` (Levenberg–Marquardt). Reuse the same object across
       calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
-    - `prefilter`: blur the finest level too (the pyramid's 5-tap binomial kernel, as ECC's
-      `gaussFiltSize=5`), which keeps noisy images from stalling the solver; its outer template
-      pixels are then down-weighted as at the coarse levels. A blur does not commute with a
-      perspective warp, so the blurred optimum is slightly biased (0.05–0.6 px seen).
-    - `polish`: with `prefilter`, a last solve on the unfiltered finest level, started from the
-      blurred optimum, removes that bias. On noisy images it fits the noise instead (median
-      0.37–0.50 px against 0.07–0.17 px without it, `bench/RESULTS.md`): pass `polish=False`
-      there.
+    - `prefilter`: blur template and image before building the pyramids (the pyramid's 5-tap
+      binomial kernel, as ECC's `gaussFiltSize=5`), which keeps noisy images from stalling the
+      solver; the outer template pixels of every blurred level are down-weighted.
+    - `polish`: with `prefilter`, solve the finest level on the unfiltered images (the coarser
+      levels stay blurred): a blur does not commute with a perspective warp, so the blurred
+      finest level's optimum is slightly biased (0.05–0.6 px seen). On noisy images the
+      unfiltered solve fits the noise instead (median 0.37–0.50 px against 0.07–0.17 px on the
+      blurred finest level, `bench/RESULTS.md`): pass `polish=False` there.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
@@ -383,16 +379,15 @@ def refine_corners(
         if tuple(m.shape) != (height, width):
             raise ValueError(f"`mask` must have the template's shape {(height, width)}, got "
                              f"{tuple(m.shape)}")
-    coarse_solvers = None
+    coarse_solver = None
     if solver is None:
         solver = default_solver(dtype, rtol, atol)
-        # the solves before the last: the coarser levels', and a blurred finest level's
-        coarse_solvers = tuple(default_solver(dtype, solver.rtol * factor, solver.atol * factor)
-                               for factor in (_COARSE_TOLERANCE_FACTOR,
-                                              _PREPOLISH_TOLERANCE_FACTOR))
+        # the solves before the last only need to bring the corners into the next one's basin
+        coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
+                                       solver.atol * _COARSE_TOLERANCE_FACTOR)
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
     options = _Options(dtype, levels, loss, robust, float(robust_scale), max_steps,
                        float(min_coverage), bool(prefilter), bool(polish))
-    return _refine_jit(t, img, c, m, solver, coarse_solvers, options)
+    return _refine_jit(t, img, c, m, solver, coarse_solver, options)

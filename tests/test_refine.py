@@ -46,8 +46,8 @@ def test_converges_float32(float32_results):
         assert bool(r.success)
         assert r.corners.dtype == jnp.float32
         assert float(r.loss) <= float(r.initial_loss)
-        # 2 levels, then the unfiltered finest level (prefilter)
-        assert r.num_steps.shape == (3,) and np.all(np.asarray(r.num_steps) >= 1)
+        # 2 levels, the finest one unfiltered (polish)
+        assert r.num_steps.shape == (2,) and np.all(np.asarray(r.num_steps) >= 1)
         assert float(r.coverage) == pytest.approx(1.0)
 
 
@@ -116,7 +116,7 @@ def test_vmap_equals_loop_with_per_element_flags(float32_results):
     n = len(c0)
     batched = jax.vmap(refine_corners)(np.broadcast_to(TEMPLATE, (n, S, S)),
                                        np.broadcast_to(IMAGE, (n,) + IMAGE.shape), c0)
-    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 3)
+    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 2)
     np.testing.assert_array_equal(np.asarray(batched.success), [True, True, True, False])
     for k, r in enumerate(float32_results):
         np.testing.assert_allclose(np.asarray(batched.corners[k]), np.asarray(r.corners),
