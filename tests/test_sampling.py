@@ -287,3 +287,11 @@ def test_sample_with_gradient_matches_the_jvp(mode, padding):
         jnp.asarray(IMAGE), x, y, mode=mode, padding=padding)
     for got, expected in zip(ours, (value, d_x, d_y), strict=True):
         np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_sample_with_gradient_bad_arguments():
+    image, x = jnp.asarray(IMAGE), jnp.asarray(X)
+    with pytest.raises(ValueError, match="padding"):
+        sample_with_gradient(image, x, x, padding="fill")  # composed by `sample`, not a tap rule
+    with pytest.raises(ValueError, match="mode"):
+        sample_with_gradient(image, x, x, mode="cubic")
