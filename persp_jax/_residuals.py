@@ -18,10 +18,10 @@ consistent with the loss (a smoothed image gradient, as in Lucas–Kanade, conve
 that is not the loss minimum where residuals stay non-zero, and the solver then stalled
 rejecting steps).
 
-`LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as a dense matrix
-(kept as `8 × N`; `value_and_jacobian` applies the chain rule in closed form: per-pixel image and
-loss derivatives, the loss's global sums by reverse mode, and the homography's `9 × 8` Jacobian,
-joined by matmuls), and answers every tangent with a matrix-vector product.
+`LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as two dense factors
+(`value_and_jacobian_factors` applies the chain rule in closed form: per-pixel image and loss
+derivatives, the loss's global sums by reverse mode, and the homography's `9 × 8` Jacobian,
+joined by matmuls), and answers every tangent with two matrix-vector products.
 optimistix linearises the residual at every step and then applies the
 linearisation many times (8 columns to materialise it for the normal equations, the predicted
 reduction of the trust region, ...): with JAX's own linearisation each application re-ran the
@@ -166,8 +166,8 @@ class LevelResidual(eqx.Module):
         - the loss is per pixel given its few sums (`residual_statistics`), whose own
           derivatives are a reverse pass each.
 
-        The 9 rows of `∂r/∂H` are then elementwise products and one small matmul, and the
-        result one `(8 × 9) · (9 × M)` matmul: no per-column pass of the sampling or the loss.
+        The 9 rows of `∂r/∂H` are then elementwise products and one small matmul: no
+        per-column pass of the sampling or the loss.
         """
         homography = self.homography(y)
         d_h = jax.jacfwd(self.homography)(y).reshape(9, y.size)

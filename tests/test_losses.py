@@ -101,3 +101,18 @@ def test_gradients_check_grads(kind, robust):
 
     # a small step: the robust kernels bend sharply at the scale, which a 1e-4 step straddles
     check_grads(f, (v, valid), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+@pytest.mark.parametrize("kind", ["ssd", "zncc"])
+def test_gradients_wrt_template_and_mask(kind):
+    # through `template_statistics` (the SSD's unit, the template's own weight) as well
+    from jax.test_util import check_grads
+
+    n = 40
+    t, v = np.asarray(T[:n], np.float64), np.asarray(V[:n], np.float64)
+    mask = np.linspace(0.3, 1.0, n)
+
+    def f(t, mask):
+        return photometric_residuals(t, v, mask, jnp.ones(n), loss=kind)
+
+    check_grads(f, (t, mask), order=1, modes=("fwd", "rev"), eps=1e-6)

@@ -295,3 +295,14 @@ def test_sample_with_gradient_bad_arguments():
         sample_with_gradient(image, x, x, padding="fill")  # composed by `sample`, not a tap rule
     with pytest.raises(ValueError, match="mode"):
         sample_with_gradient(image, x, x, mode="cubic")
+
+
+def test_check_grads_sample_with_gradient():
+    # differentiable itself (the implicit adjoint differentiates the Jacobian built from it),
+    # away from integer coordinates where the pieces join
+    x, y = X[:30] + 0.013, Y[:30] + 0.021
+
+    def f(image, x, y):
+        return jnp.stack(sample_with_gradient(image, x, y, padding="border"))
+
+    check_grads(jax.jit(f), (IMAGE, x, y), order=1, modes=["fwd", "rev"], eps=1e-6)
