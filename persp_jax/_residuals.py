@@ -31,6 +31,9 @@ a small matmul (20 steps at the finest level of a 128-px template: 290 -> 40 ms)
 data (template, image, mask: the implicit adjoint's) go through the plain residual's JVP, only when
 they are non-zero.
 
+With `blur_grid` (the finest level with `refine_corners(..., polish=False)`) the sampled values
+are blurred on the template's grid before the loss, and their derivatives with them.
+
 Speed on XLA:CPU (`_xla.py`): the template's own statistics are computed once per level
 (`level_data`), the per-pixel samples and the per-residual coefficients are materialised once each,
 and the loss's sums read their operand through `before_reduction`. Together (with the tests'
@@ -50,7 +53,7 @@ from jax.custom_derivatives import SymbolicZero
 
 from ._xla import before_reduction, materialised
 from .losses import pixel_residuals, residual_statistics, template_statistics
-from .pyramid import from_level, to_level
+from .pyramid import blur_axes, from_level, to_level
 from .sampling import sample, sample_with_gradient
 from .synthesis import quad_to_quad, transform_points
 from .warp import template_corners
@@ -93,6 +96,15 @@ class LevelResidual(eqx.Module):
     are the corners in level-`level` pixels.
 
     `warped` also gives the per-pixel validity (for the coverage of the template in the image).
+
+    `blur_grid`: `None`, or the `(h, w)` grid of the template pixels (`N = h·w`, row-major), on
+    which the image values are blurred after sampling (`pyramid.blur`, border reflected): the
+    residual then compares the blurred template with the *warped image blurred in the template's
+    frame*. That is a smooth loss (as a blurred image is) whose optimum is still the true warp for
+    any homography, where a blur of the image before the warp commutes with translations only.
+    The template given in the data must be blurred the same way. The validity stays per pixel:
+    within the blur's 2 pixels of the image border, a template pixel's blurred value takes in
+    border-clamped samples.
     """
 
     level: int = eqx.field(static=True)
@@ -101,6 +113,7 @@ class LevelResidual(eqx.Module):
     loss: str = eqx.field(static=True)
     robust: str | None = eqx.field(static=True)
     robust_scale: float = eqx.field(static=True)
+    blur_grid: tuple[int, int] | None = eqx.field(static=True, default=None)
 
     def homography(self, y: Array) -> Array:
         """The `3 × 3` homography from the level-0 template frame to level-0 image pixels."""
@@ -114,8 +127,16 @@ class LevelResidual(eqx.Module):
         inside = _ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y)
         return jnp.where(finite, inside, 0.0)
 
+    def smoothed(self, values: Array) -> Array:
+        """`values` `(..., N, C)` blurred over `blur_grid` (unchanged without one)."""
+        if self.blur_grid is None:
+            return values
+        grid = values.reshape(*values.shape[:-2], *self.blur_grid, values.shape[-1])
+        return blur_axes(grid, (-3, -2)).reshape(values.shape)
+
     def warped(self, y: Array, data: LevelData) -> tuple[Array, Array]:
-        """The image values where the template pixels land `(N, C)`, and their validity `(N,)`.
+        """The image values where the template pixels land `(N, C)` (blurred over `blur_grid`,
+        if any), and their validity `(N,)`.
 
         `y` are the corners in this level's pixels (`pyramid.to_level` of the level-0 corners):
         so the Jacobian's scale, and the solver's tolerances on `y`, are those of the level.
@@ -123,7 +144,7 @@ class LevelResidual(eqx.Module):
         points, finite = transform_points(self.homography(y), data.grid, return_valid=True)
         x, y_pos = to_level(points, self.level).T
         values, _ = sample(data.image, x, y_pos, padding="border")
-        return values, self.validity(x, y_pos, finite, data)
+        return self.smoothed(values), self.validity(x, y_pos, finite, data)
 
     def __call__(self, y: Array, data: LevelData) -> Array:
         """The residuals `(N·C,)`, differentiable w.r.t. `y` through the dense Jacobian."""
@@ -162,7 +183,8 @@ class LevelResidual(eqx.Module):
           entries as `∂x/∂H = (g, 0, -x g)/w`, `∂y/∂H = (0, g, -y g)/w`, and with `y` through
           the homography's `9 × 8` Jacobian (one per problem);
         - the sample and its validity are per pixel: `sample_with_gradient` gives the sample's
-          derivatives from the taps of its value, a JVP per axis the validity's;
+          derivatives from the taps of its value, a JVP per axis the validity's; a blur over
+          `blur_grid` is linear, so it blurs the samples' 9 rows of derivatives as the samples;
         - the loss is per pixel given its few sums (`residual_statistics`), whose own
           derivatives are a reverse pass each.
 
@@ -188,44 +210,61 @@ class LevelResidual(eqx.Module):
         c = values.shape[-1]
         state = materialised(jnp.concatenate([
             values.T, d_values_x.T, d_values_y.T, jnp.stack([valid, d_valid_x, d_valid_y])]))
-        values, d_values = state[:c].T, jnp.stack([state[c:2 * c].T, state[2 * c:3 * c].T])
-        valid, d_valid = state[3 * c], state[3 * c + 1:]
+        values, d_values_x, d_values_y = state[:c].T, state[c:2 * c].T, state[2 * c:3 * c].T
+        valid, d_valid_x, d_valid_y = state[3 * c], state[3 * c + 1], state[3 * c + 2]
+
+        # how the values and the validity move with H's 9 entries: (9, N, C) and (9, N)
+        g_per_w = jnp.stack([u * per_w, v * per_w, per_w])  # (3, N)
+
+        def along_h(d_x, d_y):  # derivatives w.r.t. x and y, (N, K) -> w.r.t. H, (9, N, K)
+            g = g_per_w[:, :, None]
+            return jnp.concatenate([d_x * g, d_y * g,
+                                    -(d_x * x0[:, None] + d_y * y0[:, None]) * g])
 
         pixel = functools.partial(pixel_residuals, template_stats=data.template_stats,
                                   loss=self.loss, robust=self.robust,
                                   robust_scale=self.robust_scale)
+        # the sums of the (smoothed) values, and their gradients w.r.t. every raw value and
+        # validity: (P, N, C), (P, N)
         stats, vjp_stats = jax.vjp(
-            lambda v, m: residual_statistics(data.template, v, data.mask, m, loss=self.loss),
+            lambda v, m: residual_statistics(data.template, self.smoothed(v), data.mask, m,
+                                             loss=self.loss),
             values, valid)
-        r, lin_pixel = jax.linearize(
-            lambda v, m: pixel(data.template, v, data.mask, m, stats), values, valid)
-        # ∂r/∂(x, y) with the sums held: (2, M)
-        direct = jax.vmap(lin_pixel)(d_values, d_valid)
-        # the sums' derivatives w.r.t. every pixel's x and y: (P, 2, N)
         flat_stats, unravel = jax.flatten_util.ravel_pytree(stats)
         basis = jnp.eye(flat_stats.size, dtype=flat_stats.dtype)
         g_values, g_valid = jax.vmap(lambda e: vjp_stats(unravel(e)))(basis)
-        d_stats_d_points = (jnp.sum(g_values[:, None] * d_values[None], axis=-1)
-                            + g_valid[:, None] * d_valid[None])
-        # ... and w.r.t. H, (P, 9): sums over the pixels, as matmuls with (g/w)ᵀ (N, 3)
+        # ... w.r.t. every pixel's x and y (P, 2, N), and w.r.t. H (P, 9): sums over the
+        # pixels, as matmuls with (g/w)ᵀ (N, 3)
+        d_stats_d_points = (jnp.sum(g_values[:, None] * jnp.stack([d_values_x, d_values_y])[None],
+                                    axis=-1)
+                            + g_valid[:, None] * jnp.stack([d_valid_x, d_valid_y])[None])
         highest = jax.lax.Precision.HIGHEST
-        g_per_w = jnp.stack([u * per_w, v * per_w, per_w], axis=1)
         s_x, s_y = d_stats_d_points[:, 0], d_stats_d_points[:, 1]
-        d_stats = jnp.matmul(jnp.concatenate([s_x, s_y, -(s_x * x0 + s_y * y0)]), g_per_w,
+        d_stats = jnp.matmul(jnp.concatenate([s_x, s_y, -(s_x * x0 + s_y * y0)]), g_per_w.T,
                              precision=highest)  # (3P, 3)
         d_stats = d_stats.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9)
+
+        values = self.smoothed(values)
+        r, lin_pixel = jax.linearize(
+            lambda v, m: pixel(data.template, v, data.mask, m, stats), values, valid)
+        # residual (n, c) depends on value (n, c) and validity n only (besides the sums): its
+        # derivatives w.r.t. them, (M,) each, with the sums held
+        by_value = lin_pixel(jnp.ones_like(values), jnp.zeros_like(valid))
+        by_valid = lin_pixel(jnp.zeros_like(values), jnp.ones_like(valid))
         # the residuals' derivatives w.r.t. the sums, (P, M)
         lin_stats = jax.linearize(
             lambda s: pixel(data.template, values, data.mask, valid, s), stats)[1]
         through_stats = jax.vmap(lambda e: lin_stats(unravel(e)))(basis)
         # the per-residual coefficients as a buffer too: else XLA:CPU fuses their per-pixel
         # computation (the loss's derivative) into each of the 9 rows below (2-5x slower)
-        coefficients = materialised(jnp.concatenate([direct, through_stats]))
-        d_x, d_y, through_stats = coefficients[0], coefficients[1], coefficients[2:]
-        # ∂r/∂H, (9, M): pixel-major residuals, each pixel's position derivative serves its C
-        # channels
-        g_per_w, x0, y0 = (jnp.repeat(q, c, axis=-1) for q in (g_per_w.T, x0, y0))
-        jac_h = (jnp.concatenate([d_x * g_per_w, d_y * g_per_w, -(d_x * x0 + d_y * y0) * g_per_w])
+        coefficients = materialised(jnp.concatenate([by_value[None], by_valid[None],
+                                                     through_stats]))
+        by_value, by_valid, through_stats = coefficients[0], coefficients[1], coefficients[2:]
+        # ∂r/∂H, (9, M): pixel-major residuals, each pixel's validity serves its C channels;
+        # the blur (if any) is linear, so it applies to the values' derivatives as to the values
+        d_values = self.smoothed(along_h(d_values_x, d_values_y)).reshape(9, -1)
+        d_valid = along_h(d_valid_x[:, None], d_valid_y[:, None])[..., 0]
+        jac_h = (by_value * d_values + by_valid * jnp.repeat(d_valid, c, axis=-1)
                  + jnp.matmul(d_stats.T, through_stats, precision=highest))
         return r, d_h, jac_h
 

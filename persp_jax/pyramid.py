@@ -73,6 +73,12 @@ def _blur_axis(image: Array, axis: int, step: int = 1) -> Array:
     return total
 
 
+def blur_axes(x: Array, axes: tuple[int, int]) -> Array:
+    """`blur` along the two `axes` of `x` (any other axes are batch or channel axes), in `x`'s
+    dtype: for arrays that carry an image grid among other axes."""
+    return _blur_axis(_blur_axis(x, axes[0]), axes[1])
+
+
 def blur(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "H W *C"]:
     """The pyramid's binomial blur `(1, 4, 6, 4, 1) / 16` along both axes, without decimation
     (border reflected about the edge pixels): `cv2.GaussianBlur(image, (5, 5), 0)`'s kernel.
@@ -83,7 +89,7 @@ def blur(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "H W *C"]:
     if img.ndim not in (2, 3):
         raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
     dtype, out_dtype = compute_dtype(img.dtype)
-    return _blur_axis(_blur_axis(img.astype(dtype), 0), 1).astype(out_dtype)
+    return blur_axes(img.astype(dtype), (0, 1)).astype(out_dtype)
 
 
 def pyr_down(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:

@@ -67,7 +67,8 @@ class RefineResult(eqx.Module):
     - `corners`: `(4, 2)`, refined corners in image pixels (TL, TR, BR, BL) — the initial corners
       whenever `success` is False.
     - `homography`: `(3, 3)`, template pixels -> image pixels, for `corners`.
-    - `loss`: the level-0 loss at `corners`; `initial_loss`: at the initial corners. Never
+    - `loss`: the loss of the finest level's solve (level 0; with `polish=False` on the images
+      blurred after the warp) at `corners`; `initial_loss`: at the initial corners. Never
       `loss > initial_loss`.
     - `success`: the finest level's solve succeeded, the result is finite, not worse than the
       start, and at least `min_coverage` of the template lies inside the image.
@@ -188,10 +189,10 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     corners = jnp.asarray(corners, dtype)
     height, width, channels = template.shape
     mask = jnp.ones((height, width), dtype) if mask is None else jnp.asarray(mask, dtype)
-    raw_template, raw_image, raw_mask = template, image, mask
+    finest = (template, image, mask)
     if options.prefilter:
-        # as ECC's gaussFiltSize: a light blur of the finest level smooths the kinks that the
-        # bilinear interpolant of a noisy image puts into the loss
+        # as ECC's gaussFiltSize: a light blur of the levels smooths the kinks that the bilinear
+        # interpolant of a noisy image puts into the loss
         template, image = blur(template), blur(image)
     templates = gaussian_pyramid(template, options.levels)
     images = gaussian_pyramid(image, options.levels)
@@ -201,25 +202,24 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     # A coarse template level is blurred with its border reflected, the image level with the
     # image's real neighbours: the two differ in the outer pixels of the template, which would
     # bias the optimum. Those pixels get no weight.
-    masks = [m if level == 0 and not options.prefilter
-             else m * jnp.asarray(_border_weight(m.shape), m.dtype)
-             for level, m in enumerate(masks)]
-    stages = [(level, templates[level], images[level], masks[level])
+    masks = masks[:1] + [m * jnp.asarray(_border_weight(m.shape), m.dtype) for m in masks[1:]]
+    stages = [(level, templates[level], images[level], masks[level], None)
               for level in reversed(range(options.levels))]
-    if options.prefilter and options.polish:
-        # Blurring does not commute with a warp that is not a translation, so the optimum on a
-        # blurred finest level sits a little (0.05-0.6 px) off the true one: the finest level is
-        # solved unfiltered, from the blurred coarser levels' result. (A blurred finest solve
-        # before it moved the corners by a fraction of a pixel for a full-size solve: 128 px,
-        # sigma = 4, 11.4 -> 9.8 ms without it, same convergence and error.)
-        stages[-1] = (0, raw_template, raw_image, raw_mask)
+    if options.prefilter:
+        # The finest level never sees the image blurred before the warp: that blur does not
+        # commute with a warp other than a translation, and the optimum would sit 0.05-0.6 px off
+        # the true one. It is solved on the unfiltered images (`polish`), or with the blur after
+        # the warp, in the template's frame, as the template's (exact for any warp).
+        template, image, mask = finest
+        stages[-1] = ((0, template, image, mask, None) if options.polish
+                      else (0, blur(template), image, mask, (height, width)))
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
     y = corners
     num_steps, level_success = [], []
-    for k, (level, t, img, m) in enumerate(stages):
+    for k, (level, t, img, m, blur_grid) in enumerate(stages):
         residual = LevelResidual(level, height, width, options.loss, options.robust,
-                                 options.robust_scale)
+                                 options.robust_scale, blur_grid)
         data = level_data(
             template=t.reshape(-1, channels),
             mask=m.reshape(-1),
@@ -317,12 +317,17 @@ def refine_corners(
       calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
     - `prefilter`: blur template and image before building the pyramids (the pyramid's 5-tap
       binomial kernel, as ECC's `gaussFiltSize=5`), which keeps noisy images from stalling the
-      solver; the outer template pixels of every blurred level are down-weighted.
-    - `polish`: with `prefilter`, solve the finest level on the unfiltered images (the coarser
-      levels stay blurred): a blur does not commute with a perspective warp, so the blurred
-      finest level's optimum is slightly biased (0.05–0.6 px seen). On noisy images the
-      unfiltered solve fits the noise instead (median 0.37–0.50 px against 0.07–0.17 px on the
-      blurred finest level, `bench/RESULTS.md`): pass `polish=False` there.
+      solver; the outer template pixels of every blurred level are down-weighted. The finest
+      level never sees the image blurred before the warp: that blur does not commute with a
+      perspective warp, and its optimum would be biased (0.05–0.6 px seen); `polish` says how
+      the finest level is solved instead.
+    - `polish`: with `prefilter`, `True` solves the finest level on the unfiltered images: exact,
+      and the fastest on clean images, but on noisy ones the solve fits the noise, drawn towards
+      half-pixel shifts where bilinear interpolation averages it (median error ~0.4 px,
+      `bench/RESULTS.md`). `False` blurs the warped image in the template's frame there (and
+      the template alike), which keeps the optimum exact for any warp and is not drawn by the
+      noise (3-5x less error on noisy images), at the cost of blurring the Jacobian too
+      (1.4-1.7x the time of a clean refinement): pass `polish=False` for noisy images.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 

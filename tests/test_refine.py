@@ -91,23 +91,34 @@ def test_occlusion_with_robust_loss():
     assert corner_error(robust.corners) < corner_error(ssd.corners)
 
 
-def test_perspective_template_is_found_without_bias():
-    # a template rectified from a perspective quad: the pre-blur alone would leave ~0.05 px of
-    # bias here, since a blur does not commute with a warp that is not a translation
+@pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
+def test_perspective_template_is_found_without_bias(polish):
+    # a template rectified from a perspective quad: a blur of the image before the warp would
+    # leave ~0.05 px of bias here, since it does not commute with a warp that is not a
+    # translation; the finest level is solved unfiltered (polish) or blurred after the warp
     from persp_jax import rectify
 
     quad = TRUE + np.array([[3.0, 2.0], [-2.0, 4.0], [4.0, -3.0], [-3.0, -2.0]], np.float32)
     template = rectify(IMAGE, quad, (S, S))
     start = quad + np.random.default_rng(5).normal(0.0, 2.0, (4, 2)).astype(np.float32)
-    r = refine_corners(template, IMAGE, start)
+    r = refine_corners(template, IMAGE, start, polish=polish)
+    assert r.num_steps.shape == (2,)
     assert bool(r.success)
     assert corner_error(r.corners, quad) < 0.02
 
 
-def test_without_polish_the_blurred_solve_is_last():
-    r = refine_corners(TEMPLATE, IMAGE, starts(1, 3.0)[0], polish=False)
-    assert r.num_steps.shape == (2,) and bool(r.success)
-    assert corner_error(r.corners) < 0.1
+def test_noisy_images_without_polish():
+    # the unfiltered finest solve is drawn towards half-pixel shifts, where bilinear
+    # interpolation averages the noise (here ~0.4 px off); blurred after the warp it is not
+    rng = np.random.default_rng(10)
+    template = TEMPLATE + rng.normal(0.0, 0.03, TEMPLATE.shape).astype(np.float32)
+    image = IMAGE + rng.normal(0.0, 0.03, IMAGE.shape).astype(np.float32)
+    c0 = starts(1, 3.0)[0]
+    blurred = refine_corners(template, image, c0, polish=False)
+    unfiltered = refine_corners(template, image, c0)
+    assert bool(blurred.success)
+    assert corner_error(blurred.corners) < 0.25
+    assert corner_error(blurred.corners) < corner_error(unfiltered.corners)
 
 
 def test_vmap_equals_loop_with_per_element_flags(float32_results):

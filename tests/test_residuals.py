@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from persp_jax._residuals import LevelResidual, level_data
+from persp_jax.pyramid import blur
 from persp_jax.refine import _level_grid
 
 RNG = np.random.default_rng(0)
@@ -28,10 +29,11 @@ INSIDE = jnp.asarray([[10.3, 9.8], [26.1, 10.4], [25.7, 27.2], [9.6, 26.5]])
 PARTLY_OUTSIDE = INSIDE + jnp.asarray([20.0, 3.0])
 
 
+@pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
 @pytest.mark.parametrize("loss, robust", [("ssd", None), ("ssd", "huber"), ("zncc", None),
                                           ("zncc", "charbonnier")])
-def test_jacobian_matches_autodiff(loss, robust):
-    residual = LevelResidual(0, S, S, loss, robust, 0.02)
+def test_jacobian_matches_autodiff(loss, robust, blur_grid):
+    residual = LevelResidual(0, S, S, loss, robust, 0.02, blur_grid)
     ours = jax.jit(residual.value_and_jacobian)
     plain = jax.jit(lambda y: (residual.plain(y, DATA), jax.jacfwd(residual.plain)(y, DATA)))
     # the custom JVP answers corner tangents from that matrix
@@ -47,8 +49,9 @@ def test_jacobian_matches_autodiff(loss, robust):
                                    atol=1e-12)
 
 
-def test_data_tangents_match_autodiff():
-    residual = LevelResidual(0, S, S, "zncc", None, 0.02)
+@pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
+def test_data_tangents_match_autodiff(blur_grid):
+    residual = LevelResidual(0, S, S, "zncc", None, 0.02, blur_grid)
     t_image = jnp.asarray(RNG.normal(size=IMAGE.shape))
     t_data = dataclasses.replace(jax.tree.map(jnp.zeros_like, DATA), image=t_image)
     t_y = jnp.asarray(RNG.normal(size=(4, 2)))
@@ -64,3 +67,13 @@ def test_data_tangents_match_autodiff():
 
     grad, expected = gradient(residual), gradient(residual.plain)
     np.testing.assert_allclose(grad, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_blurred_values_are_the_warped_image_blurred_on_the_template_grid():
+    unblurred = LevelResidual(0, S, S, "ssd", None, 0.02)
+    blurred = LevelResidual(0, S, S, "ssd", None, 0.02, (S, S))
+    values, valid = unblurred.warped(INSIDE, DATA)
+    values_blurred, valid_blurred = blurred.warped(INSIDE, DATA)
+    expected = blur(values.reshape(S, S, -1)).reshape(values.shape)
+    np.testing.assert_allclose(values_blurred, expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(valid_blurred, valid)
