@@ -59,6 +59,10 @@ _DEFAULT_MAX_STEPS = 40
 # basin, and a solve's last few steps gain little. 128 px, σ = 4: 13.1 ms with 10x, 11.2 ms with
 # 100x, with the same convergence.
 _COARSE_TOLERANCE_FACTOR = 100.0
+# ... and the maximum norm in their Cauchy test: with the root mean square (as the last solve)
+# they took more steps, at any factor tried (1, 3, 10, 100x), and the batched refinement, which
+# waits for its slowest item, 1.1-2x longer.
+_COARSE_NORM = optx.max_norm
 
 
 class RefineResult(eqx.Module):
@@ -135,11 +139,17 @@ class _NormalEquationsDescent(optx.AbstractDescent):
 
 @functools.lru_cache(maxsize=32)
 def default_solver(dtype=jnp.float32, rtol: float | None = None,
-                   atol: float | None = None) -> optx.LevenbergMarquardt:
+                   atol: float | None = None, norm=optx.rms_norm) -> optx.LevenbergMarquardt:
     """The default solver: `optimistix.LevenbergMarquardt` with per-dtype tolerances, its descent
     solving the 8×8 normal equations (`_NormalEquationsDescent`).
 
     float32: `rtol=1e-5, atol=1e-3`; float64: `rtol=1e-8, atol=1e-6` (either can be overridden).
+    `norm`: the norm of optimistix's Cauchy test, which stops when both the corners' and the
+    residuals' changes are under the tolerances. The root mean square (the default) asks that
+    of the residuals as a whole; optimistix's own default, the maximum over them, waited for
+    every pixel of the template (each one moves with its own image gradient), taking a few more
+    steps for no better corners: 128 px, finest levels of 64 refinements 4.4 -> 3.3 steps, the
+    median error unchanged (0.0000 px), and noisy images 2x faster.
     Cached, so that the same arguments give the same object and no recompilation.
     """
     dtype = jnp.dtype(dtype)
@@ -148,6 +158,7 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None,
     solver = optx.LevenbergMarquardt(
         rtol=default_rtol if rtol is None else float(rtol),
         atol=default_atol if atol is None else float(atol),
+        norm=norm,
     )
     return eqx.tree_at(lambda s: s.descent, solver, _NormalEquationsDescent())
 
@@ -389,7 +400,7 @@ def refine_corners(
         solver = default_solver(dtype, rtol, atol)
         # the solves before the last only need to bring the corners into the next one's basin
         coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
-                                       solver.atol * _COARSE_TOLERANCE_FACTOR)
+                                       solver.atol * _COARSE_TOLERANCE_FACTOR, _COARSE_NORM)
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")

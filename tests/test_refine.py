@@ -15,6 +15,7 @@ import pytest
 import skimage.data
 
 from persp_jax import refine_corners
+from persp_jax.refine import default_solver
 from persp_jax.sampling import sample
 
 S, X0, Y0 = 64, 48, 48
@@ -163,6 +164,15 @@ def test_other_least_squares_solver():
     r = refine_corners(TEMPLATE, IMAGE, c0, solver=solver, levels=1)
     assert bool(r.success)
     assert corner_error(r.corners) < 0.02
+
+
+def test_default_solver_is_cached_per_dtype_and_tolerances():
+    # the same object for the same arguments: the compiled refinement is keyed on it
+    assert default_solver(jnp.float32) is default_solver(jnp.float32)
+    assert default_solver(jnp.float32, 1e-4) is not default_solver(jnp.float32)
+    f32, f64 = default_solver(jnp.float32), default_solver(jnp.float64)
+    assert (f32.rtol, f32.atol, f64.rtol, f64.atol) == (1e-5, 1e-3, 1e-8, 1e-6)
+    assert f32.norm is optx.rms_norm
 
 
 def test_implicit_gradients_match_finite_differences():
