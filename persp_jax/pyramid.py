@@ -38,6 +38,9 @@ MIN_LEVEL_SIZE = 8
 _DEFAULT_COARSEST = 24
 
 _BINOMIAL = (1.0, 4.0, 6.0, 4.0, 1.0)
+# ... convolved with itself: two blurs in one pass. A blur with a symmetric kernel commutes with
+# the reflection of the border, so the borders agree too (up to rounding).
+_BINOMIAL_TWICE = (1.0, 8.0, 28.0, 56.0, 70.0, 56.0, 28.0, 8.0, 1.0)
 
 
 def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -> int:
@@ -53,23 +56,27 @@ def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -
     return 1 + int(math.floor(math.log2(side / coarsest)))
 
 
-def _blur_axis(image: Array, axis: int, step: int = 1) -> Array:
+def _blur_axis(image: Array, axis: int, step: int = 1, twice: bool = False) -> Array:
     """The binomial blur along `axis`, border reflected about the edge pixel (REFLECT_101), kept
     at every `step`-th pixel (from the first): decimating here, rather than after, saves the
-    pixels that would be thrown away."""
+    pixels that would be thrown away. `twice`: the blur applied twice, in one pass."""
     n = image.shape[axis]
     if n == 1:
         return image
+    if twice and n <= len(_BINOMIAL_TWICE) // 2:  # too short to reflect by 4: two passes
+        return _blur_axis(_blur_axis(image, axis), axis, step)
+    kernel = _BINOMIAL_TWICE if twice else _BINOMIAL
+    half = len(kernel) // 2
     pad = [(0, 0)] * image.ndim
-    pad[axis] = (2, 2)
+    pad[axis] = (half, half)
     # jnp.pad's "reflect" excludes the edge pixel (`-1 -> 1`): OpenCV's BORDER_REFLECT_101. A
     # side of 2 pixels cannot reflect by 2, so "symmetric" (`-1 -> 0`) stands in there.
-    padded = jnp.pad(image, pad, mode="reflect" if n > 2 else "symmetric")
+    padded = jnp.pad(image, pad, mode="reflect" if n > half else "symmetric")
     total = 0.0
-    for k, weight in enumerate(_BINOMIAL):
+    for k, weight in enumerate(kernel):
         index = [slice(None)] * image.ndim
         index[axis] = slice(k, k + n, step)
-        total = total + (weight / 16.0) * padded[tuple(index)]
+        total = total + (weight / sum(kernel)) * padded[tuple(index)]
     return total
 
 
@@ -128,6 +135,26 @@ def gaussian_pyramid(image: Float[ArrayLike, "H W *C"], levels: int) -> list[Arr
     for _ in range(levels - 1):
         pyramid.append(pyr_down(pyramid[-1]))
     return pyramid
+
+
+def prefiltered_levels(image: Float[ArrayLike, "H W *C"], levels: int) -> list[Array]:
+    """`gaussian_pyramid(blur(image), levels)[1:]`, the coarser levels of the pyramid of the
+    blurred image, without the blurred image itself: level 1 takes the prefilter's blur and the
+    pyramid's in one decimating 9-tap pass per axis (the binomial kernel convolved with itself).
+    A blur of a whole photograph was most of a refinement's cost outside its solves (512 x 512:
+    0.8 ms of 1.0 ms for its pyramid).
+
+    **Arguments:** `image` `(H, W)` or `(H, W, C)`, `levels` >= 1. **Returns:** `levels - 1`
+    arrays, as `gaussian_pyramid`'s levels 1 on.
+    """
+    img = jnp.asarray(image)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    if levels <= 1:
+        return []
+    dtype, _ = compute_dtype(img.dtype)
+    first = _blur_axis(_blur_axis(img.astype(dtype), 0, 2, twice=True), 1, 2, twice=True)
+    return [first] + gaussian_pyramid(first, levels - 1)[1:]
 
 
 def to_level(points: Float[ArrayLike, "*batch 2"], level: int) -> Float[Array, "*batch 2"]:

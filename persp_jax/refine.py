@@ -37,6 +37,7 @@ from .pyramid import (
     default_levels,
     from_level,
     gaussian_pyramid,
+    prefiltered_levels,
     pyr_down,
     to_level,
 )
@@ -200,13 +201,13 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     corners = jnp.asarray(corners, dtype)
     height, width, channels = template.shape
     mask = jnp.ones((height, width), dtype) if mask is None else jnp.asarray(mask, dtype)
-    finest = (template, image, mask)
-    if options.prefilter:
-        # as ECC's gaussFiltSize: a light blur of the levels smooths the kinks that the bilinear
-        # interpolant of a noisy image puts into the loss
-        template, image = blur(template), blur(image)
-    templates = gaussian_pyramid(template, options.levels)
-    images = gaussian_pyramid(image, options.levels)
+    # The coarser levels: with `prefilter`, as ECC's gaussFiltSize, of the images lightly blurred,
+    # which smooths the kinks that the bilinear interpolant of a noisy image puts into the loss.
+    def coarser(x):
+        return (prefiltered_levels(x, options.levels) if options.prefilter
+                else gaussian_pyramid(x, options.levels)[1:])
+
+    templates, images = [template] + coarser(template), [image] + coarser(image)
     masks = [mask]
     for _ in range(options.levels - 1):
         masks.append(pyr_down(masks[-1]))
@@ -216,14 +217,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     masks = masks[:1] + [m * jnp.asarray(_border_weight(m.shape), m.dtype) for m in masks[1:]]
     stages = [(level, templates[level], images[level], masks[level], None)
               for level in reversed(range(options.levels))]
-    if options.prefilter:
+    if options.prefilter and not options.polish:
         # The finest level never sees the image blurred before the warp: that blur does not
         # commute with a warp other than a translation, and the optimum would sit 0.05-0.6 px off
         # the true one. It is solved on the unfiltered images (`polish`), or with the blur after
         # the warp, in the template's frame, as the template's (exact for any warp).
-        template, image, mask = finest
-        stages[-1] = ((0, template, image, mask, None) if options.polish
-                      else (0, blur(template), image, mask, (height, width)))
+        stages[-1] = (0, blur(template), image, mask, (height, width))
     adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
 
     y = corners

@@ -1,10 +1,19 @@
-"""Gaussian pyramid: OpenCV's pyrDown values and sizes, coordinate scaling, default levels."""
+"""Gaussian pyramid: OpenCV's pyrDown values and sizes, coordinate scaling, default levels, the
+prefiltered levels (one 9-tap pass) against blur-then-pyramid."""
 
 import cv2
 import numpy as np
 import pytest
 
-from persp_jax.pyramid import default_levels, from_level, gaussian_pyramid, pyr_down, to_level
+from persp_jax.pyramid import (
+    blur,
+    default_levels,
+    from_level,
+    gaussian_pyramid,
+    prefiltered_levels,
+    pyr_down,
+    to_level,
+)
 
 
 @pytest.mark.parametrize("shape", [(32, 48), (33, 47), (7, 9), (20, 30, 3)])
@@ -15,6 +24,21 @@ def test_pyr_down_matches_opencv(shape):
     ref = cv2.pyrDown(image)  # BORDER_DEFAULT = REFLECT_101, size ((W+1)//2, (H+1)//2)
     assert ours.shape == ref.shape
     np.testing.assert_allclose(ours, ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(40, 33), (9, 5, 3), (4, 7), (2, 6), (1, 5)])
+def test_prefiltered_levels_are_the_pyramid_of_the_blurred_image(shape):
+    # sides of 4 or less cannot reflect by the 9-tap kernel's 4 pixels: two passes there
+    image = np.random.default_rng(1).random(shape)
+    ours = prefiltered_levels(image, 3)
+    ref = gaussian_pyramid(blur(image), 3)[1:]
+    assert [a.shape for a in ours] == [b.shape for b in ref]
+    for a, b in zip(ours, ref, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    # and the blur itself is OpenCV's GaussianBlur (5x5 binomial, BORDER_REFLECT_101)
+    if min(shape[:2]) > 2:
+        np.testing.assert_allclose(blur(image), cv2.GaussianBlur(image, (5, 5), 0), atol=1e-12)
+    assert prefiltered_levels(image, 1) == []
 
 
 def test_pyr_down_float32_keeps_dtype():
@@ -66,3 +90,5 @@ def test_gradients_check_grads():
     image = np.random.default_rng(3).random((9, 11, 2))
     check_grads(pyr_down, (image,), order=2, modes=("fwd", "rev"))
     check_grads(lambda im: gaussian_pyramid(im, 2)[-1], (image,), order=1, modes=("fwd", "rev"))
+    check_grads(lambda im: prefiltered_levels(im, 3)[-1], (image,), order=1,
+                modes=("fwd", "rev"))
