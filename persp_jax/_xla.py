@@ -3,8 +3,8 @@
 Both return their argument's finite values unchanged, with the derivative of the identity; they
 only change how XLA:CPU (jaxlib 0.10) splits the computation into loops. Non-finite entries:
 `before_reduction` keeps NaN and turns ±Inf into ±max (whose square is still Inf);
-`materialised` makes the column of a non-finite entry NaN (0 · NaN), and no other. Measured on a
-128-px template (16,384 pixels), 2-core x86-64.
+`materialised` keeps every value as it is. Measured on a 128-px template (16,384 pixels), 2-core
+x86-64.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jax.custom_batching import custom_vmap
 
 __all__ = ["before_reduction", "materialised"]
 
@@ -31,32 +30,17 @@ def before_reduction(x: Array) -> Array:
     return jax.lax.clamp(-big, x, big)
 
 
-@jax.custom_jvp
 def materialised(x: Array) -> Array:
-    """`x` `(..., K, N)`, through an exact identity matmul (HIGHEST precision), so that it is a
-    buffer.
+    """`x`, divided by a one computed at run time, so that it is a buffer.
 
-    A dot's result is always a buffer; XLA:CPU otherwise fuses a per-pixel computation into
-    each of its consumers and recomputes it there (for the Jacobian's 9 rows: 2-5x slower).
-    Under `jax.vmap` the identity is batched too (`_batched_identity_dot`), and the tangent
-    passes through unchanged (the map is the identity).
+    XLA:CPU otherwise fuses a per-pixel computation into each of its consumers and recomputes it
+    there (the sampling's gathers; for the Jacobian's 9 rows: 2-5x slower). A division is an
+    expensive operation, which XLA does not duplicate into several consumers, so the loop that
+    ends in it writes its result once. The one must not be a constant, which XLA would fold
+    away: `1 + 0·x₀` (exactly 1 for a finite first entry `x₀`, and 1 otherwise). It replaced an
+    identity matmul, the previous way of forcing a buffer (one 128-px Jacobian with the normal
+    equations: 1.24 -> 1.08 ms), which also needed its own batching rule under `jax.vmap`.
     """
-    return _identity_dot(x)
-
-
-@materialised.defjvp
-def _materialised_jvp(primals, tangents):
-    return materialised(primals[0]), tangents[0]
-
-
-@custom_vmap
-def _identity_dot(x: Array) -> Array:
-    return jnp.matmul(jnp.eye(x.shape[-2], dtype=x.dtype), x, precision=jax.lax.Precision.HIGHEST)
-
-
-@_identity_dot.def_vmap
-def _batched_identity_dot(axis_size, in_batched, x):
-    # an identity with the batch axis too: a batched dot. With one shared identity XLA:CPU folds
-    # the batch into N behind a transposed copy of `x` (a vmapped batch of 16: 6 ms per call).
-    eye = jnp.broadcast_to(jnp.eye(x.shape[-2], dtype=x.dtype), x.shape[:-1] + x.shape[-2:-1])
-    return jnp.matmul(eye, x, precision=jax.lax.Precision.HIGHEST), True
+    first = jax.lax.stop_gradient(x).reshape(-1)[0]
+    one = jnp.where(jnp.isfinite(first), 1 + 0 * first, 1).astype(x.dtype)
+    return x / one

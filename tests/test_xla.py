@@ -1,5 +1,5 @@
 """The XLA:CPU fusion helpers are identities on finite values, with the derivatives of the
-identity, under `jax.jit` and `jax.vmap` (where `materialised` has its own batching rule)."""
+identity, under `jax.jit` and `jax.vmap`."""
 
 import jax
 import jax.numpy as jnp
@@ -15,9 +15,11 @@ def test_materialised_is_the_identity():
     np.testing.assert_array_equal(jax.jit(materialised)(X[0]), X[0])
     np.testing.assert_array_equal(jax.jit(jax.vmap(materialised))(X), X)
     np.testing.assert_array_equal(jax.vmap(jax.vmap(materialised))(X[:, None]), X[:, None])
-    # a non-finite entry spoils its own column (0 · NaN), no other
-    nan = np.asarray(materialised(X[0].at[1, 2].set(jnp.nan)))
-    assert np.all(np.isnan(nan[:, 2])) and not np.any(np.isnan(np.delete(nan, 2, axis=1)))
+    # non-finite entries stay as they are, the first one included, and spoil nothing else
+    for index in ((1, 2), (0, 0)):
+        for bad in (jnp.nan, jnp.inf, -jnp.inf):
+            x = X[0].at[index].set(bad)
+            np.testing.assert_array_equal(jax.jit(materialised)(x), x)
 
 
 def test_materialised_derivatives():
