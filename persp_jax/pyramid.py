@@ -18,7 +18,9 @@ from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jaxtyping import ArrayLike, Float
 
@@ -59,25 +61,50 @@ def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -
 def _blur_axis(image: Array, axis: int, step: int = 1, twice: bool = False) -> Array:
     """The binomial blur along `axis`, border reflected about the edge pixel (REFLECT_101), kept
     at every `step`-th pixel (from the first): decimating here, rather than after, saves the
-    pixels that would be thrown away. `twice`: the blur applied twice, in one pass."""
+    pixels that would be thrown away. `twice`: the blur applied twice, in one pass.
+
+    Without a padded copy of `image` (XLA:CPU writes one out: 0.2 ms for a 512 x 512 photograph):
+    the outputs whose taps all lie inside read `image` directly, the few at either end read it
+    at reflected indices, and the three parts are joined.
+    """
     n = image.shape[axis]
     if n == 1:
         return image
     if twice and n <= len(_BINOMIAL_TWICE) // 2:  # too short to reflect by 4: two passes
         return _blur_axis(_blur_axis(image, axis), axis, step)
-    kernel = _BINOMIAL_TWICE if twice else _BINOMIAL
+    kernel = np.asarray(_BINOMIAL_TWICE if twice else _BINOMIAL)
+    kernel = kernel / kernel.sum()
     half = len(kernel) // 2
-    pad = [(0, 0)] * image.ndim
-    pad[axis] = (half, half)
-    # jnp.pad's "reflect" excludes the edge pixel (`-1 -> 1`): OpenCV's BORDER_REFLECT_101. A
-    # side of 2 pixels cannot reflect by 2, so "symmetric" (`-1 -> 0`) stands in there.
-    padded = jnp.pad(image, pad, mode="reflect" if n > half else "symmetric")
-    total = 0.0
-    for k, weight in enumerate(kernel):
-        index = [slice(None)] * image.ndim
-        index[axis] = slice(k, k + n, step)
-        total = total + (weight / sum(kernel)) * padded[tuple(index)]
-    return total
+    outputs = np.arange(0, n, step)
+    # the taps of every output, reflected about the edge pixels (REFLECT_101); a side of 2
+    # pixels cannot reflect by 2, so it reflects about the edge itself (`-1 -> 0`) there
+    taps = outputs[:, None] + np.arange(-half, half + 1)[None, :]
+    if n > half:
+        taps = np.abs(taps)
+        taps = np.where(taps > n - 1, 2 * (n - 1) - taps, taps)
+    else:
+        taps = np.where(taps < 0, -1 - taps, taps)
+        taps = np.where(taps > n - 1, 2 * n - 1 - taps, taps)
+    inside = np.all(taps == outputs[:, None] + np.arange(-half, half + 1)[None, :], axis=1)
+    first = int(np.argmax(inside)) if inside.any() else len(outputs)
+    last = len(outputs) - int(np.argmax(inside[::-1])) if inside.any() else len(outputs)
+
+    def take(rows):  # the weighted taps of the outputs `rows` (a range), by explicit indices
+        parts = [jnp.take(image, taps[rows, k], axis=axis) for k in range(len(kernel))]
+        return sum(float(w) * p for w, p in zip(kernel, parts, strict=True))
+
+    pieces = []
+    if first > 0:
+        pieces.append(take(slice(0, first)))
+    if last > first:
+        start = outputs[first] - half
+        pieces.append(sum(
+            float(w) * jax.lax.slice_in_dim(image, start + k, start + k + (last - first - 1) * step
+                                            + 1, step, axis)
+            for k, w in enumerate(kernel)))
+    if last < len(outputs):
+        pieces.append(take(slice(last, len(outputs))))
+    return pieces[0] if len(pieces) == 1 else jnp.concatenate(pieces, axis=axis)
 
 
 def blur_axes(x: Array, axes: tuple[int, int]) -> Array:
