@@ -150,7 +150,11 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None,
     of the residuals as a whole; optimistix's own default, the maximum over them, waited for
     every pixel of the template (each one moves with its own image gradient), taking a few more
     steps for no better corners: 128 px, finest levels of 64 refinements 4.4 -> 3.3 steps, the
-    median error unchanged (0.0000 px), and noisy images 2x faster.
+    median error unchanged (0.0000 px), and noisy images 2x faster. At a solve's first
+    evaluation the test compares the residuals with zero, so a start that already fits to an RMS
+    residual under `atol` (a loss under ~1e-6) is kept as it is: on clean images the corners
+    then end within ~0.01 px of the optimum (notebook 03: median 6e-5 to 4e-3 px; with
+    `refine_corners(..., atol=1e-4)` 1e-5 to 2e-4 px).
     Cached, so that the same arguments give the same object and no recompilation.
     """
     dtype = jnp.dtype(dtype)
