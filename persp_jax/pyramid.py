@@ -174,10 +174,12 @@ def prefiltered_levels(image: Float[ArrayLike, "H W *C"], levels: int) -> list[A
     **Arguments:** `image` `(H, W)` or `(H, W, C)`, `levels` >= 1. **Returns:** `levels - 1`
     arrays, as `gaussian_pyramid`'s levels 1 on.
     """
+    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
+        raise ValueError(f"`levels` must be an integer >= 1, got {levels!r}")
     img = jnp.asarray(image)
     if img.ndim not in (2, 3):
         raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
-    if levels <= 1:
+    if levels == 1:
         return []
     dtype, _ = compute_dtype(img.dtype)
     first = _blur_axis(_blur_axis(img.astype(dtype), 0, 2, twice=True), 1, 2, twice=True)

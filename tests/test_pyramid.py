@@ -82,6 +82,10 @@ def test_errors():
         gaussian_pyramid(np.zeros((8, 8)), 0)
     with pytest.raises(ValueError, match="image"):
         pyr_down(np.zeros((2, 8, 8, 1)))
+    with pytest.raises(ValueError, match="levels"):
+        prefiltered_levels(np.zeros((8, 8)), 0)
+    with pytest.raises(ValueError, match="image"):
+        prefiltered_levels(np.zeros((2, 8, 8, 1)), 2)
 
 
 def test_gradients_check_grads():
