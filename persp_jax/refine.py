@@ -61,8 +61,8 @@ _DEFAULT_MAX_STEPS = 40
 # 100x, with the same convergence.
 _COARSE_TOLERANCE_FACTOR = 100.0
 # ... and the maximum norm in their Cauchy test: with the root mean square (as the last solve)
-# they took more steps, at any factor tried (1, 3, 10, 100x), and the batched refinement, which
-# waits for its slowest item, 1.1-2x longer.
+# they took more steps, at any factor tried (1, 3, 10, 100x), and the batched refinement (then
+# stepped in lockstep, waiting for its slowest item) 1.1-2x longer.
 _COARSE_NORM = optx.max_norm
 
 
@@ -136,6 +136,64 @@ class _NormalEquationsDescent(optx.AbstractDescent):
         delta = jax.scipy.linalg.cho_solve(factor, state.jtr)
         unravel = jax.flatten_util.ravel_pytree(state.y_zero)[1]
         return unravel(-delta), optx.RESULTS.successful
+
+
+def _loops_over_batches() -> bool:
+    """Whether a batched solve loops over its items (`_solve_per_item`): on a single CPU device.
+    With several devices the batch may be sharded across them, and a loop over it would gather
+    it onto one (`tests/test_sharding.py`)."""
+    return jax.default_backend() == "cpu" and jax.device_count() == 1
+
+
+def _solve_per_item(inputs):
+    """optimistix's primal solve (`inputs`: its inputs, then its function and its while loop).
+
+    Under `jax.vmap` on one CPU device it loops over the batch (`lax.map`), where a batched
+    solve would step every item until the slowest one converges: at the three levels of 64
+    refinements of 128 px, 18, 25 and 6 steps against 6.7, 4.9 and 3.3 on average, and each
+    batched step cost more per item than an unbatched one (1.46 vs 1.1 ms at the finest level).
+    On a GPU (whose parallelism is across the batch) or several devices it stays batched.
+    """
+    *inputs, primal_fn, while_loop = inputs
+    dynamic, static = eqx.partition((*inputs, while_loop), eqx.is_array)
+    out_static = []  # the solution's non-array leaves, the same at every trace
+
+    def solve(dynamic):
+        out_dynamic, out_static_now = eqx.partition(primal_fn(eqx.combine(dynamic, static)),
+                                                    eqx.is_array)
+        out_static.append(out_static_now)
+        return out_dynamic
+
+    per_item = jax.custom_batching.custom_vmap(solve)
+
+    @per_item.def_vmap
+    def _(axis_size, in_batched, dynamic):
+        (batched,) = in_batched
+
+        def one_by_one(dynamic):
+            shared = eqx.filter(dynamic, batched, inverse=True)
+            return jax.lax.map(lambda item: per_item(eqx.combine(item, shared)),
+                               eqx.filter(dynamic, batched))
+
+        def lockstep(dynamic):
+            in_axes = jax.tree.map(lambda b: 0 if b else None, batched)
+            return jax.vmap(solve, in_axes=(in_axes,), axis_size=axis_size)(dynamic)
+
+        # chosen when tracing (`lax.platform_dependent` would compile both: +5 s)
+        out = (one_by_one if _loops_over_batches() else lockstep)(dynamic)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return eqx.combine(per_item(dynamic), out_static[0])
+
+
+class _PerItemImplicitAdjoint(optx.ImplicitAdjoint):
+    """`optimistix.ImplicitAdjoint` (gradients by the implicit function theorem) whose solve
+    runs item by item under `jax.vmap` on one CPU device (`_solve_per_item`)."""
+
+    def apply(self, primal_fn, rewrite_fn, inputs, tags):
+        # optimistix wants a global primal function: the solver's own goes in with the inputs,
+        # after those that `rewrite_fn` reads
+        return super().apply(_solve_per_item, rewrite_fn, inputs + (primal_fn,), tags)
 
 
 @functools.lru_cache(maxsize=32)
@@ -227,7 +285,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         # the true one. It is solved on the unfiltered images (`polish`), or with the blur after
         # the warp, in the template's frame, as the template's (exact for any warp).
         stages[-1] = (0, blur(template), image, mask, (height, width))
-    adjoint = optx.ImplicitAdjoint(linear_solver=lx.SVD())
+    adjoint = _PerItemImplicitAdjoint(linear_solver=lx.SVD())
 
     y = corners
     num_steps, level_success = [], []
@@ -352,6 +410,11 @@ def refine_corners(
 
     **Dtypes:** computed in the promoted dtype of the inputs (integer images: the default float
     dtype; float16/bfloat16: float32), which is also the result's.
+
+    **Batches:** under `jax.vmap`, when JAX runs on a single CPU device, every level's solve
+    loops over the batch, each item taking its own number of steps; on a GPU or several
+    devices (where a batch may be sharded) the batch is solved at once, every item stepping
+    until the slowest one has converged. The results are the same.
 
     **Derivatives:** `jax.grad`/`jax.jacrev` of functions of the result w.r.t. `template`,
     `image`, `corners` and `mask` go through optimistix's `ImplicitAdjoint` (the implicit

@@ -14,6 +14,7 @@ import optimistix as optx
 import pytest
 import skimage.data
 
+import persp_jax.refine as refine_module
 from persp_jax import refine_corners
 from persp_jax.refine import default_solver
 from persp_jax.sampling import sample
@@ -122,19 +123,31 @@ def test_noisy_images_without_polish():
     assert corner_error(blurred.corners) < corner_error(unfiltered.corners)
 
 
-def test_vmap_equals_loop_with_per_element_flags(float32_results):
+@pytest.mark.parametrize("one_by_one", [True, False], ids=["one-by-one", "lockstep"])
+@pytest.mark.parametrize("shared_image", [False, True], ids=["batched-image", "shared-image"])
+def test_vmap_equals_loop_with_per_element_flags(float32_results, one_by_one, shared_image,
+                                                 monkeypatch):
+    # the solves loop over the batch on the CPU, and step it in lockstep on other backends
+    monkeypatch.setattr(refine_module, "_loops_over_batches", lambda: one_by_one)
     c0 = starts(3, 3.0)
     c0 = np.concatenate([c0, TRUE[None] + 1000.0])  # the last one lies outside the image
+    # a batch size per strategy: JAX caches the batched program per size, not per strategy
+    if not one_by_one:
+        c0 = np.concatenate([c0, c0[:1]])
     n = len(c0)
-    batched = jax.vmap(refine_corners)(np.broadcast_to(TEMPLATE, (n, S, S)),
-                                       np.broadcast_to(IMAGE, (n,) + IMAGE.shape), c0)
+    templates = np.broadcast_to(TEMPLATE, (n, S, S))
+    if shared_image:
+        batched = jax.vmap(refine_corners, in_axes=(0, None, 0))(templates, IMAGE, c0)
+    else:
+        batched = jax.vmap(refine_corners)(templates, np.broadcast_to(IMAGE, (n,) + IMAGE.shape),
+                                           c0)
     assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 2)
-    np.testing.assert_array_equal(np.asarray(batched.success), [True, True, True, False])
+    np.testing.assert_array_equal(np.asarray(batched.success)[:4], [True, True, True, False])
     for k, r in enumerate(float32_results):
         np.testing.assert_allclose(np.asarray(batched.corners[k]), np.asarray(r.corners),
                                    atol=1e-3)
         np.testing.assert_array_equal(np.asarray(batched.num_steps[k]), np.asarray(r.num_steps))
-    np.testing.assert_array_equal(np.asarray(batched.corners[-1]), c0[-1])
+    np.testing.assert_array_equal(np.asarray(batched.corners[3]), c0[3])
 
 
 def test_template_outside_image():
@@ -175,15 +188,20 @@ def test_default_solver_is_cached_per_dtype_and_tolerances():
     assert f32.norm is optx.rms_norm
 
 
-def test_implicit_gradients_match_finite_differences():
-    # A sub-pixel template (offset 0.3, 0.2 px) so that the optimum is not on the integer grid
-    # where the bilinear interpolant has kinks; float64 and tight tolerances so the solve is
-    # converged far below the finite-difference step.
-    s, x0, y0 = 32, 60.3, 50.2
+def subpixel_template(x0, y0, s=32):
+    """A template sampled from `IMAGE64` at a sub-pixel offset, so that the optimum is not on the
+    integer grid where the bilinear interpolant has kinks; and its true corners."""
     ys, xs = np.mgrid[0:s, 0:s].astype(np.float64)
-    image = jnp.asarray(IMAGE64)
-    template, _ = sample(image, jnp.asarray(xs + x0), jnp.asarray(ys + y0))
+    template, _ = sample(jnp.asarray(IMAGE64), jnp.asarray(xs + x0), jnp.asarray(ys + y0))
     true = np.array([[x0, y0], [x0 + s - 1, y0], [x0 + s - 1, y0 + s - 1], [x0, y0 + s - 1]])
+    return template, true
+
+
+def test_implicit_gradients_match_finite_differences():
+    # float64 and tight tolerances so that the solve is converged far below the
+    # finite-difference step
+    image = jnp.asarray(IMAGE64)
+    template, true = subpixel_template(60.3, 50.2)
     c0 = jnp.asarray(true + np.random.default_rng(6).normal(0, 0.3, (4, 2)))
     weights = jnp.asarray(np.random.default_rng(7).normal(size=(4, 2)))
 
@@ -209,6 +227,28 @@ def test_implicit_gradients_match_finite_differences():
         assert float(jnp.sum(grad * direction)) == pytest.approx(float(fd), rel=1e-4, abs=1e-7)
     # locally, the optimum does not depend on where the solve started
     np.testing.assert_allclose(np.asarray(grads[2]), 0.0, atol=1e-12)
+
+
+def test_implicit_gradients_under_vmap_equal_a_loop():
+    # reverse mode through solves that run one by one under vmap (float32, default tolerances)
+    image = jnp.asarray(IMAGE64, jnp.float32)
+    problems = [subpixel_template(60.3, 50.2), subpixel_template(70.6, 40.1)]
+    templates = jnp.stack([t for t, _ in problems]).astype(jnp.float32)
+    rng = np.random.default_rng(9)
+    c0 = jnp.asarray(np.stack([true + rng.normal(0, 0.3, (4, 2)) for _, true in problems]),
+                     jnp.float32)
+    weights = jnp.asarray(rng.normal(size=(4, 2)), jnp.float32)
+
+    def f(template, corners):
+        return jnp.sum(weights * refine_corners(template, image, corners, levels=1).corners)
+
+    batched = jax.vmap(jax.grad(f, argnums=(0, 1)))(templates, c0)
+    for k in range(len(problems)):
+        one = jax.grad(f, argnums=(0, 1))(templates[k], c0[k])
+        assert np.abs(np.asarray(one[0])).max() > 0
+        np.testing.assert_allclose(np.asarray(batched[0][k]), np.asarray(one[0]), rtol=1e-4,
+                                   atol=1e-4 * np.abs(np.asarray(one[0])).max())
+        np.testing.assert_array_equal(np.asarray(batched[1][k]), np.asarray(one[1]))
 
 
 def test_bad_inputs():
