@@ -52,7 +52,12 @@ from jax import Array
 from jax.custom_derivatives import SymbolicZero
 
 from ._xla import before_reduction, materialised
-from .losses import pixel_residuals, residual_statistics, template_statistics
+from .losses import (
+    pixel_residuals,
+    residual_statistics,
+    statistics_use_values,
+    template_statistics,
+)
 from .pyramid import blur_axes, from_level, to_level
 from .sampling import sample, sample_with_gradient
 from .synthesis import quad_to_quad, transform_points
@@ -61,6 +66,9 @@ from .warp import template_corners
 # Width, in level pixels, of the ramp over which a sample's weight falls from 1 to 0 as it
 # approaches the border of the image (the line through the outermost pixel centres).
 _BORDER_RAMP = 1.0
+# ... and the extra distance, in level pixels, at which `LevelResidual.inside_ramp` counts a
+# template as clear of that ramp: far more than the rounding of a warped position.
+_INSIDE_MARGIN = 0.01
 
 
 def _ramp(distance: Array) -> Array:
@@ -185,6 +193,9 @@ class LevelResidual(eqx.Module):
         - the sample and its validity are per pixel: `sample_with_gradient` gives the sample's
           derivatives from the taps of its value, a JVP per axis the validity's; a blur over
           `blur_grid` is linear, so it blurs the samples' 9 rows of derivatives as the samples;
+          the validity's part is only formed where some template pixel lands in the image's
+          border ramp (`inside_ramp` false: a `lax.cond`, which under a batched `jax.vmap`
+          that steps in lockstep computes both branches);
         - the loss is per pixel given its few sums (`residual_statistics`), whose own
           derivatives are a reverse pass each.
 
@@ -201,25 +212,27 @@ class LevelResidual(eqx.Module):
         per_w = 0.5 ** self.level / w  # level pixels per unit of H·g
         x, y_pos = to_level(points, self.level).T
         values, d_values_x, d_values_y = sample_with_gradient(data.image, x, y_pos)
-        valid, d_valid_x = jax.jvp(lambda x: self.validity(x, y_pos, finite, data), (x,),
-                                   (jnp.ones_like(x),))
-        d_valid_y = jax.jvp(lambda y_pos: self.validity(x, y_pos, finite, data), (y_pos,),
-                            (jnp.ones_like(x),))[1]
+        valid = self.validity(x, y_pos, finite, data)
         # every per-pixel quantity below as one buffer: XLA:CPU otherwise recomputes the
-        # sampling (its gathers included) inside each consumer
+        # sampling (its gathers included) inside each consumer, and the geometry in each of the
+        # 9 rows
         c = values.shape[-1]
-        state = materialised(jnp.concatenate([
-            values.T, d_values_x.T, d_values_y.T, jnp.stack([valid, d_valid_x, d_valid_y])]))
+        state = materialised(jnp.concatenate([values.T, d_values_x.T, d_values_y.T,
+                                              valid[None]]))
         values, d_values_x, d_values_y = state[:c].T, state[c:2 * c].T, state[2 * c:3 * c].T
-        valid, d_valid_x, d_valid_y = state[3 * c], state[3 * c + 1], state[3 * c + 2]
-
-        # how the values and the validity move with H's 9 entries: (9, N, C) and (9, N)
-        g_per_w = jnp.stack([u * per_w, v * per_w, per_w])  # (3, N)
+        valid = state[3 * c]
+        geometry = materialised(jnp.stack([u * per_w, v * per_w, per_w, x0, y0]))
+        g_per_w, x0, y0 = geometry[:3], geometry[3], geometry[4]  # (3, N), (N,), (N,)
 
         def along_h(d_x, d_y):  # derivatives w.r.t. x and y, (N, K) -> w.r.t. H, (9, N, K)
             g = g_per_w[:, :, None]
             return jnp.concatenate([d_x * g, d_y * g,
                                     -(d_x * x0[:, None] + d_y * y0[:, None]) * g])
+
+        def sums_along_h(s_x, s_y):  # Σ over the pixels of along_h, (P, N) each -> (P, 9)
+            d = jnp.matmul(jnp.concatenate([s_x, s_y, -(s_x * x0 + s_y * y0)]), g_per_w.T,
+                           precision=jax.lax.Precision.HIGHEST)  # (3P, 3)
+            return d.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9)
 
         pixel = functools.partial(pixel_residuals, template_stats=data.template_stats,
                                   loss=self.loss, robust=self.robust,
@@ -233,16 +246,6 @@ class LevelResidual(eqx.Module):
         flat_stats, unravel = jax.flatten_util.ravel_pytree(stats)
         basis = jnp.eye(flat_stats.size, dtype=flat_stats.dtype)
         g_values, g_valid = jax.vmap(lambda e: vjp_stats(unravel(e)))(basis)
-        # ... w.r.t. every pixel's x and y (P, 2, N), and w.r.t. H (P, 9): sums over the
-        # pixels, as matmuls with (g/w)ᵀ (N, 3)
-        d_stats_d_points = (jnp.sum(g_values[:, None] * jnp.stack([d_values_x, d_values_y])[None],
-                                    axis=-1)
-                            + g_valid[:, None] * jnp.stack([d_valid_x, d_valid_y])[None])
-        highest = jax.lax.Precision.HIGHEST
-        s_x, s_y = d_stats_d_points[:, 0], d_stats_d_points[:, 1]
-        d_stats = jnp.matmul(jnp.concatenate([s_x, s_y, -(s_x * x0 + s_y * y0)]), g_per_w.T,
-                             precision=highest)  # (3P, 3)
-        d_stats = d_stats.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9)
 
         values = self.smoothed(values)
         r, lin_pixel = jax.linearize(
@@ -260,13 +263,53 @@ class LevelResidual(eqx.Module):
         coefficients = materialised(jnp.concatenate([by_value[None], by_valid[None],
                                                      through_stats]))
         by_value, by_valid, through_stats = coefficients[0], coefficients[1], coefficients[2:]
-        # ∂r/∂H, (9, M): pixel-major residuals, each pixel's validity serves its C channels;
-        # the blur (if any) is linear, so it applies to the values' derivatives as to the values
-        d_values = self.smoothed(along_h(d_values_x, d_values_y)).reshape(9, -1)
-        d_valid = along_h(d_valid_x[:, None], d_valid_y[:, None])[..., 0]
-        jac_h = (by_value * d_values + by_valid * jnp.repeat(d_valid, c, axis=-1)
-                 + jnp.matmul(d_stats.T, through_stats, precision=highest))
+        def through_values():
+            # ∂r/∂H through the values, (9, M): pixel-major residuals; the blur (if any) is
+            # linear, so it applies to the values' derivatives as to the values
+            jac = by_value * self.smoothed(along_h(d_values_x, d_values_y)).reshape(9, -1)
+            if not statistics_use_values(self.loss):
+                return jac
+            # ... and through the sums' dependence on them
+            d_stats = sums_along_h(*(jnp.sum(g_values * d, axis=-1)
+                                     for d in (d_values_x, d_values_y)))
+            return jac + jnp.matmul(d_stats.T, through_stats,
+                                    precision=jax.lax.Precision.HIGHEST)
+
+        def with_validity():
+            # ... plus through the validity, near the image's border: each pixel's validity
+            # serves its C channels
+            ones = jnp.ones_like(x)
+            d_valid = materialised(jnp.stack([
+                jax.jvp(lambda x: self.validity(x, y_pos, finite, data), (x,), (ones,))[1],
+                jax.jvp(lambda y_pos: self.validity(x, y_pos, finite, data), (y_pos,),
+                        (ones,))[1]]))
+            d_valid_x, d_valid_y = d_valid[0], d_valid[1]
+            d_valid = along_h(d_valid_x[:, None], d_valid_y[:, None])[..., 0]
+            d_stats = sums_along_h(g_valid * d_valid_x, g_valid * d_valid_y)
+            return (through_values() + by_valid * jnp.repeat(d_valid, c, axis=-1)
+                    + jnp.matmul(d_stats.T, through_stats, precision=jax.lax.Precision.HIGHEST))
+
+        # The validity is 1, and its derivative 0, wherever the warped template lies wholly
+        # inside the image's ramp: that part is skipped then (a third of a Jacobian's time)
+        jac_h = jax.lax.cond(self.inside_ramp(homography, data), through_values, with_validity)
         return r, d_h, jac_h
+
+    def inside_ramp(self, homography: Array, data: LevelData) -> Array:
+        """Whether every template pixel lands at least `_BORDER_RAMP` (plus a rounding margin)
+        inside the image, where its validity is 1 with zero derivative: `()` bool.
+
+        From the template's 4 corners: where `w` has one sign at all of them (it is affine in
+        the template pixel, so then it keeps that sign over the template), the template's image
+        is the convex quad of the corners' images."""
+        corners = template_corners((self.height, self.width), homography.dtype)
+        w = corners @ homography[2, :2] + homography[2, 2]
+        points, finite = transform_points(homography, corners, return_valid=True)
+        x, y = to_level(points, self.level).T
+        height, width = data.image.shape[:2]
+        margin = _BORDER_RAMP + _INSIDE_MARGIN
+        return ((jnp.all(w > 0) | jnp.all(w < 0)) & jnp.all(finite)
+                & jnp.all((x >= margin) & (x <= width - 1 - margin)
+                          & (y >= margin) & (y <= height - 1 - margin)))
 
     def loss_and_coverage(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The loss (`Σ r² / Σ mask²`) and the fraction of the template's weight inside the image,

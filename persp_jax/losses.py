@@ -37,7 +37,7 @@ from ._checks import check_choice
 from ._xla import before_reduction
 
 __all__ = ["LOSSES", "ROBUST", "photometric_residuals", "pixel_residuals", "residual_statistics",
-           "robust_residual", "template_statistics"]
+           "robust_residual", "statistics_use_values", "template_statistics"]
 
 LOSSES = ("ssd", "zncc")
 ROBUST = (None, "charbonnier", "huber")
@@ -151,6 +151,13 @@ def residual_statistics(
     shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
     return (inside, *_weighted_stats(template, w2, inside, shift),
             *_weighted_stats(warped, w2, inside, shift))
+
+
+def statistics_use_values(loss: str) -> bool:
+    """Whether `residual_statistics(..., loss=loss)` depend on the warped values (`"zncc"`), not
+    only on the validity (`"ssd"`)."""
+    check_choice(loss, "loss", LOSSES)
+    return loss != "ssd"
 
 
 def pixel_residuals(

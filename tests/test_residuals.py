@@ -49,6 +49,27 @@ def test_jacobian_matches_autodiff(loss, robust, blur_grid):
                                    atol=1e-12)
 
 
+def test_inside_ramp_tells_which_jacobian_is_formed():
+    # INSIDE skips the validity's derivatives, PARTLY_OUTSIDE needs them (both are checked
+    # against autodiff above)
+    residual = LevelResidual(0, S, S, "ssd", None, 0.02)
+    inside = jax.jit(lambda c: residual.inside_ramp(residual.homography(c), DATA))
+    assert bool(inside(INSIDE)) and not bool(inside(PARTLY_OUTSIDE))
+    # a corner within the ramp (1 px) plus its rounding margin of the border, or beyond it
+    for corner, expected in [((1.02, 9.8), True), ((1.005, 9.8), False), ((0.5, 9.8), False),
+                             ((10.3, 38.5), False), ((10.3, 37.98), True)]:
+        corners = INSIDE.at[0].set(jnp.asarray(corner)) if corner[1] < 20 else (
+            INSIDE.at[3].set(jnp.asarray(corner)))
+        assert bool(inside(corners)) is expected, corner
+    # the line at infinity through the template: its image is not the corners' quad
+    bowtie = INSIDE[jnp.asarray([0, 2, 1, 3])]
+    assert not bool(inside(bowtie))
+    # a coarser level's pixels: the same corners, halved
+    coarse = LevelResidual(1, S, S, "ssd", None, 0.02)
+    coarse_image = dataclasses.replace(DATA, image=IMAGE[::2, ::2])
+    assert bool(coarse.inside_ramp(coarse.homography(INSIDE / 2), coarse_image))
+
+
 @pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
 def test_data_tangents_match_autodiff(blur_grid):
     residual = LevelResidual(0, S, S, "zncc", None, 0.02, blur_grid)
