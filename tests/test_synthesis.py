@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
@@ -24,7 +24,8 @@ quad_to_quad = jax.jit(pj.quad_to_quad)
 quad_to_quad_solve = jax.jit(functools.partial(pj.quad_to_quad, method="linear_solve"))
 transform_points = jax.jit(pj.transform_points)
 
-PROPERTY = settings(max_examples=15, deadline=None)
+# derandomize: the same examples on every run, so that CI does not pass or fail by the draw
+PROPERTY = settings(max_examples=15, deadline=None, derandomize=True)
 
 
 def random_quads(rng, n, size=100.0, offset=0.0, jitter=0.25):
@@ -192,13 +193,18 @@ class TestProperties:
 
     @PROPERTY
     @given(quad_params, quad_params)
+    # found by a random draw: 1-px quads 10^4 px from the origin, where H is the identity and
+    # the two evaluations' roundings leave its translation at -2.9e-9 and -1.7e-9
+    @example((0, 1.0, 1e4), (0, 1.0, 1e4))
     def test_batch_equals_loop(self, a, b):
         (src, _), (dst, _) = quads_from(a, 4), quads_from(b, 4)
         batched = np.asarray(quad_to_quad(src, dst))
+        # not bit-equal: XLA may contract multiply-adds differently for another shape, and the
+        # rounding grows with the quads' distance from the origin in units of their size
+        conditioning = max(1.0, 1e-2 * max(a[2] / a[1], b[2] / b[1]))
         for k in range(4):
-            # not bit-equal: XLA may contract multiply-adds differently for another shape
             np.testing.assert_allclose(batched[k], quad_to_quad(src[k], dst[k]), rtol=1e-10,
-                                       atol=1e-10 * np.abs(batched[k]).max())
+                                       atol=1e-10 * conditioning * np.abs(batched[k]).max())
 
 
 class TestBatching:
