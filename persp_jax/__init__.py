@@ -8,6 +8,9 @@ source to destination; images are `(..., H, W)` or `(..., H, W, C)` with integer
 
 from .dlt import check_correspondences as check_correspondences
 from .dlt import homography_from_points as homography_from_points
+from .levenberg_marquardt import (
+    NormalEquationsLevenbergMarquardt as NormalEquationsLevenbergMarquardt,
+)
 from .losses import photometric_residuals as photometric_residuals
 from .pyramid import default_levels as default_levels
 from .pyramid import gaussian_pyramid as gaussian_pyramid
@@ -33,6 +36,7 @@ from .warp import warp_perspective as warp_perspective
 __version__ = "0.1.0"
 
 __all__ = [
+    "NormalEquationsLevenbergMarquardt",
     "RefineResult",
     "adjugate",
     "check_correspondences",

@@ -18,31 +18,36 @@ consistent with the loss (a smoothed image gradient, as in Lucas–Kanade, conve
 that is not the loss minimum where residuals stay non-zero, and the solver then stalled
 rejecting steps).
 
-`LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as two dense factors
-(`value_and_jacobian_factors` applies the chain rule in closed form: per-pixel image and loss
-derivatives, the loss's global sums by reverse mode, and the homography's `9 × 8` Jacobian,
-joined by matmuls), and answers every tangent with two matrix-vector products.
-optimistix linearises the residual at every step and then applies the
-linearisation many times (8 columns to materialise it for the normal equations, the predicted
-reduction of the trust region, ...): with JAX's own linearisation each application re-ran the
-per-pixel tangent arithmetic of the warp, the sampling and the loss, and it closed over a dozen
-per-pixel intermediates carried through the solver's loop; the dense matrix makes each application
-a small matmul (20 steps at the finest level of a 128-px template: 290 -> 40 ms). Tangents of the
-data (template, image, mask: the implicit adjoint's) go through the plain residual's JVP, only when
-they are non-zero.
+`LevelResidual.__call__` carries a custom JVP that forms that Jacobian once, as a dense `8 × M`
+matrix (`value_and_jacobian` applies the chain rule in closed form: per-pixel image and loss
+derivatives, the loss's global sums by reverse mode, the warped positions' derivatives from the
+homography's `9 × 8` Jacobian), and answers every tangent with a matrix-vector product. With
+JAX's own linearisation each application of the linearisation (optimistix's solvers apply it many
+times per step) re-ran the per-pixel tangent arithmetic of the warp, the sampling and the loss,
+and it closed over a dozen per-pixel intermediates carried through the solver's loop; the dense
+matrix makes each application a small matmul (20 steps at the finest level of a 128-px template:
+290 -> 40 ms). Tangents of the data (template, image, mask: the implicit adjoint's) go through
+the plain residual's JVP, only when they are non-zero.
+
+The default solver (`levenberg_marquardt.NormalEquationsLevenbergMarquardt`) does not linearise
+at all: it takes `normal_equations`, the residuals with `JᵀJ` and `Jᵀr` from that same matrix,
+formed only for a step that will use them.
 
 With `blur_grid` (the finest level with `refine_corners(..., polish=False)`) the sampled values
 are blurred on the template's grid before the loss, and their derivatives with them.
 
 Speed on XLA:CPU (`_xla.py`): the template's own statistics are computed once per level
-(`level_data`), the per-pixel samples and the per-residual coefficients are materialised once each,
-and the loss's sums read their operand through `before_reduction`. Together (with the tests'
-float64 agreement unchanged) one Jacobian of a 128-px template went from 1.9 to 1.1 ms.
+(`level_data`), the per-pixel samples, geometry and per-residual coefficients are materialised
+once each, and the loss's sums read their operand through `before_reduction`. Together (with the
+tests' float64 agreement unchanged) one Jacobian of a 128-px template went from 1.9 to 1.1 ms;
+its normal equations, formed in `y`'s 8 coordinates rather than through H's 9 entries, now take
+0.73-0.8 ms.
 """
 
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 
 import equinox as eqx
 import jax
@@ -171,68 +176,100 @@ class LevelResidual(eqx.Module):
 
     def value_and_jacobian(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The residuals `(M,)` and their Jacobian w.r.t. the flattened `y`, transposed: `(8, M)`
-        (the layout the columns are assembled in; `(M, 8)` cost XLA:CPU a transpose)."""
-        r, d_h, jac_h = self.value_and_jacobian_factors(y, data)
-        return r, jnp.matmul(d_h.T, jac_h, precision=jax.lax.Precision.HIGHEST)
+        (the layout XLA:CPU forms the normal equations fastest from; `(M, 8)` also cost it a
+        transpose)."""
+        r, jacobian = self._linearisation(y, data)
+        return r, jacobian()
 
-    def value_and_jacobian_factors(self, y: Array, data: LevelData
-                                   ) -> tuple[Array, Array, Array]:
-        """The residuals `(M,)` and the two factors of their Jacobian: the homography's w.r.t.
-        the flattened `y`, `(9, 8)`, and the residuals' w.r.t. the homography, transposed,
-        `(9, M)`; the Jacobian is their product.
+    def normal_equations(self, y: Array, data: LevelData,
+                         needed: Callable[[Array], Array] | None = None
+                         ) -> tuple[Array, Array, Array]:
+        """The residuals `r` `(M,)` and the Gauss–Newton normal equations at `y`: `JᵀJ`
+        `(8, 8)` and `Jᵀr` `(8,)`, `J` the residuals' Jacobian w.r.t. the flattened `y`
+        (`value_and_jacobian`). For `levenberg_marquardt.NormalEquationsLevenbergMarquardt`.
 
-        Kept apart, the custom JVP applies them right to left: its 8 columns (the normal
-        equations) are then one `(8 × 9) · (9 × M)` product, where the product formed here and
-        multiplied by the identity of the columns' basis cost XLA:CPU two.
+        `needed(r)`, if given, says (a `()` bool) whether the normal equations will be used: where
+        not (a rejected or a final step), they are zeros and the Jacobian is never formed (a
+        `lax.cond`: under a batched `jax.vmap` that steps in lockstep, both branches run).
+        """
+        r, jacobian = self._linearisation(y, data)
+
+        def formed():
+            jac = jacobian()
+            highest = jax.lax.Precision.HIGHEST
+            return jnp.matmul(jac, jac.T, precision=highest), jnp.matmul(jac, r, precision=highest)
+
+        if needed is None:
+            return r, *formed()
+        shapes = jax.eval_shape(formed)
+        jtj, jtr = jax.lax.cond(needed(r), formed,
+                                lambda: tuple(jnp.zeros(a.shape, a.dtype) for a in shapes))
+        return r, jtj, jtr
+
+    def _linearisation(self, y: Array, data: LevelData) -> tuple[Array, Callable[[], Array]]:
+        """The residuals `(M,)`, and a function forming their Jacobian `(8, M)` (so that it can be
+        formed only where needed: the sums' and the loss's derivatives are traced there too).
 
         The chain rule in closed form, split at the warped positions and at the loss's sums:
 
-        - a position `p = (H·g)/w` (`g` the template pixel) moves with the homography's 9
-          entries as `∂x/∂H = (g, 0, -x g)/w`, `∂y/∂H = (0, g, -y g)/w`, and with `y` through
-          the homography's `9 × 8` Jacobian (one per problem);
+        - a position `p = (H·g)/w` (`g = (u, v, 1)` the template pixel) moves with `y` as
+          `∂x/∂y = (∂H₀/∂y·g - x ∂H₂/∂y·g)/w`, likewise `y` with `H₁` (`Hᵢ` the rows of the
+          homography, whose `9 × 8` Jacobian is one per problem): `(8, N)` per axis;
         - the sample and its validity are per pixel: `sample_with_gradient` gives the sample's
           derivatives from the taps of its value, a JVP per axis the validity's; a blur over
-          `blur_grid` is linear, so it blurs the samples' 9 rows of derivatives as the samples;
+          `blur_grid` is linear, so it blurs the samples' 8 rows of derivatives as the samples;
           the validity's part is only formed where some template pixel lands in the image's
           border ramp (`inside_ramp` false: a `lax.cond`, which under a batched `jax.vmap`
           that steps in lockstep computes both branches);
         - the loss is per pixel given its few sums (`residual_statistics`), whose own
           derivatives are a reverse pass each.
 
-        The 9 rows of `∂r/∂H` are then elementwise products and one small matmul: no
-        per-column pass of the sampling or the loss.
+        The 8 rows are then elementwise products and one small matmul: no per-column pass of the
+        sampling or the loss. Formed in `y`'s 8 coordinates directly rather than through the
+        homography's 9 entries, which cost an `(8 × 9) · (9 × M)` product more.
         """
         homography = self.homography(y)
-        d_h = jax.jacfwd(self.homography)(y).reshape(9, y.size)
+        # materialised: XLA:CPU would otherwise fuse the tail of its computation into every
+        # element of the (8, N) rows that broadcast it
+        d_h = materialised(jax.jacfwd(self.homography)(y).reshape(3, 3, y.size))
         points, finite = transform_points(homography, data.grid, return_valid=True)
         u, v = data.grid[:, 0], data.grid[:, 1]
         # the perspective divide of `transform_points`: by `w` where finite, by 1 elsewhere
         w = jnp.where(finite, homography[2, 0] * u + homography[2, 1] * v + homography[2, 2], 1.0)
         x0, y0 = (jnp.where(finite, p, 0.0) for p in points.T)
         per_w = 0.5 ** self.level / w  # level pixels per unit of H·g
+
+        # the per-pixel geometry as one buffer: XLA:CPU otherwise recomputes it (the perspective
+        # divide included) for each of the 8 rows of every consumer
+        geometry = materialised(jnp.stack([u * per_w, v * per_w, per_w, x0, y0]))
+        g_per_w, x0, y0 = geometry[:3], geometry[3], geometry[4]  # (3, N), (N,), (N,)
+
+        def row_along_y(i):  # ∂(Hᵢ·g)/∂y / w, (8, N)
+            return sum(d_h[i, j][:, None] * g_per_w[j] for j in range(3))
+
         x, y_pos = to_level(points, self.level).T
         values, d_values_x, d_values_y = sample_with_gradient(data.image, x, y_pos)
         valid = self.validity(x, y_pos, finite, data)
-        # every per-pixel quantity below as one buffer: XLA:CPU otherwise recomputes the
-        # sampling (its gathers included) inside each consumer, and the geometry in each of the
-        # 9 rows
+        # every per-pixel sample as one buffer too: else the sampling (its gathers included) is
+        # recomputed inside each consumer
         c = values.shape[-1]
         state = materialised(jnp.concatenate([values.T, d_values_x.T, d_values_y.T,
                                               valid[None]]))
         values, d_values_x, d_values_y = state[:c].T, state[c:2 * c].T, state[2 * c:3 * c].T
         valid = state[3 * c]
-        geometry = materialised(jnp.stack([u * per_w, v * per_w, per_w, x0, y0]))
-        g_per_w, x0, y0 = geometry[:3], geometry[3], geometry[4]  # (3, N), (N,), (N,)
 
-        def along_h(d_x, d_y):  # derivatives w.r.t. x and y, (N, K) -> w.r.t. H, (9, N, K)
-            g = g_per_w[:, :, None]
-            return jnp.concatenate([d_x * g, d_y * g,
-                                    -(d_x * x0[:, None] + d_y * y0[:, None]) * g])
+        def along_y(d_x, d_y):  # derivatives w.r.t. x and y, (N, K) -> w.r.t. y, (8, N, K)
+            # formed where used, inside `lax.cond`'s branches: computed outside, they would be
+            # buffers passed in
+            d_w = row_along_y(2)
+            d_x_position, d_y_position = row_along_y(0) - x0 * d_w, row_along_y(1) - y0 * d_w
+            return d_x * d_x_position[:, :, None] + d_y * d_y_position[:, :, None]
 
-        def sums_along_h(s_x, s_y):  # Σ over the pixels of along_h, (P, N) each -> (P, 9)
+        def sums_along_y(s_x, s_y):  # Σ over the pixels of along_y, (P, N) each -> (P, 8)
+            # through H's 9 entries: one (3P, N) · (N, 3) product
             d = jnp.matmul(jnp.concatenate([s_x, s_y, -(s_x * x0 + s_y * y0)]), g_per_w.T,
-                           precision=jax.lax.Precision.HIGHEST)  # (3P, 3)
-            return d.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9)
+                           precision=jax.lax.Precision.HIGHEST)
+            return d.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9) @ d_h.reshape(9, -1)
 
         pixel = functools.partial(pixel_residuals, template_stats=data.template_stats,
                                   loss=self.loss, robust=self.robust,
@@ -245,37 +282,45 @@ class LevelResidual(eqx.Module):
             values, valid)
         flat_stats, unravel = jax.flatten_util.ravel_pytree(stats)
         basis = jnp.eye(flat_stats.size, dtype=flat_stats.dtype)
-        g_values, g_valid = jax.vmap(lambda e: vjp_stats(unravel(e)))(basis)
-
-        values = self.smoothed(values)
+        smoothed_values = self.smoothed(values)
         r, lin_pixel = jax.linearize(
-            lambda v, m: pixel(data.template, v, data.mask, m, stats), values, valid)
-        # residual (n, c) depends on value (n, c) and validity n only (besides the sums): its
-        # derivatives w.r.t. them, (M,) each, with the sums held
-        by_value = lin_pixel(jnp.ones_like(values), jnp.zeros_like(valid))
-        by_valid = lin_pixel(jnp.zeros_like(values), jnp.ones_like(valid))
-        # the residuals' derivatives w.r.t. the sums, (P, M)
-        lin_stats = jax.linearize(
-            lambda s: pixel(data.template, values, data.mask, valid, s), stats)[1]
-        through_stats = jax.vmap(lambda e: lin_stats(unravel(e)))(basis)
-        # the per-residual coefficients as a buffer too: else XLA:CPU fuses their per-pixel
-        # computation (the loss's derivative) into each of the 9 rows below (2-5x slower)
-        coefficients = materialised(jnp.concatenate([by_value[None], by_valid[None],
-                                                     through_stats]))
-        by_value, by_valid, through_stats = coefficients[0], coefficients[1], coefficients[2:]
-        def through_values():
-            # ∂r/∂H through the values, (9, M): pixel-major residuals; the blur (if any) is
+            lambda v, m: pixel(data.template, v, data.mask, m, stats), smoothed_values, valid)
+
+        def jacobian():
+            g_values, g_valid = jax.vmap(lambda e: vjp_stats(unravel(e)))(basis)
+            # residual (n, c) depends on value (n, c) and validity n only (besides the sums): its
+            # derivatives w.r.t. them, (M,) each, with the sums held
+            by_value = lin_pixel(jnp.ones_like(smoothed_values), jnp.zeros_like(valid))
+            by_valid = lin_pixel(jnp.zeros_like(smoothed_values), jnp.ones_like(valid))
+            # the residuals' derivatives w.r.t. the sums, (P, M)
+            lin_stats = jax.linearize(
+                lambda s: pixel(data.template, smoothed_values, data.mask, valid, s), stats)[1]
+            through_stats = jax.vmap(lambda e: lin_stats(unravel(e)))(basis)
+            # the per-residual coefficients as a buffer too: else XLA:CPU fuses their per-pixel
+            # computation (the loss's derivative) into each of the 8 rows below (2-5x slower)
+            coefficients = materialised(jnp.concatenate([by_value[None], by_valid[None],
+                                                         through_stats]))
+            by_value, by_valid, through_stats = (coefficients[0], coefficients[1],
+                                                 coefficients[2:])
+            return jax.lax.cond(self.inside_ramp(homography, data),
+                                functools.partial(through_values, g_values, by_value,
+                                                  through_stats),
+                                functools.partial(with_validity, g_values, g_valid, by_value,
+                                                  by_valid, through_stats))
+
+        def through_values(g_values, by_value, through_stats):
+            # ∂r/∂y through the values, (8, M): pixel-major residuals; the blur (if any) is
             # linear, so it applies to the values' derivatives as to the values
-            jac = by_value * self.smoothed(along_h(d_values_x, d_values_y)).reshape(9, -1)
+            jac = by_value * self.smoothed(along_y(d_values_x, d_values_y)).reshape(8, -1)
             if not statistics_use_values(self.loss):
                 return jac
             # ... and through the sums' dependence on them
-            d_stats = sums_along_h(*(jnp.sum(g_values * d, axis=-1)
+            d_stats = sums_along_y(*(jnp.sum(g_values * d, axis=-1)
                                      for d in (d_values_x, d_values_y)))
             return jac + jnp.matmul(d_stats.T, through_stats,
                                     precision=jax.lax.Precision.HIGHEST)
 
-        def with_validity():
+        def with_validity(g_values, g_valid, by_value, by_valid, through_stats):
             # ... plus through the validity, near the image's border: each pixel's validity
             # serves its C channels
             ones = jnp.ones_like(x)
@@ -284,15 +329,15 @@ class LevelResidual(eqx.Module):
                 jax.jvp(lambda y_pos: self.validity(x, y_pos, finite, data), (y_pos,),
                         (ones,))[1]]))
             d_valid_x, d_valid_y = d_valid[0], d_valid[1]
-            d_valid = along_h(d_valid_x[:, None], d_valid_y[:, None])[..., 0]
-            d_stats = sums_along_h(g_valid * d_valid_x, g_valid * d_valid_y)
-            return (through_values() + by_valid * jnp.repeat(d_valid, c, axis=-1)
+            by_position = along_y(d_valid_x[:, None], d_valid_y[:, None])[..., 0]
+            d_stats = sums_along_y(g_valid * d_valid_x, g_valid * d_valid_y)
+            return (through_values(g_values, by_value, through_stats)
+                    + by_valid * jnp.repeat(by_position, c, axis=-1)
                     + jnp.matmul(d_stats.T, through_stats, precision=jax.lax.Precision.HIGHEST))
 
         # The validity is 1, and its derivative 0, wherever the warped template lies wholly
         # inside the image's ramp: that part is skipped then (a third of a Jacobian's time)
-        jac_h = jax.lax.cond(self.inside_ramp(homography, data), through_values, with_validity)
-        return r, d_h, jac_h
+        return r, jacobian
 
     def inside_ramp(self, homography: Array, data: LevelData) -> Array:
         """Whether every template pixel lands at least `_BORDER_RAMP` (plus a rounding margin)
@@ -339,8 +384,8 @@ def _residual_jvp(residual: LevelResidual, primals, tangents):
         r = residual.plain(y, data)
         t_out = jnp.zeros_like(r)
     else:
-        r, d_h, jac_h = residual.value_and_jacobian_factors(y, data)
-        t_out = (d_h @ t_y.reshape(-1)) @ jac_h
+        r, jac = residual.value_and_jacobian(y, data)
+        t_out = t_y.reshape(-1) @ jac
     if not all(_is_zero(t) for t in jax.tree.leaves(t_data, is_leaf=_is_zero)):
         # the plain JVP needs every data tangent; the zero ones are cheap to make here
         t_data = jax.tree.map(lambda t, p: jnp.zeros_like(p) if _is_zero(t) else t, t_data, data,

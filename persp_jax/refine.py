@@ -20,7 +20,6 @@ import functools
 
 import equinox as eqx
 import jax
-import jax.flatten_util
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
@@ -30,6 +29,7 @@ from jaxtyping import ArrayLike, Bool, Float, Int
 
 from ._checks import check_choice, check_trailing, compute_dtype
 from ._residuals import LevelResidual, level_data
+from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
 from .losses import LOSSES, ROBUST
 from .pyramid import (
     MIN_LEVEL_SIZE,
@@ -92,52 +92,6 @@ class RefineResult(eqx.Module):
     coverage: Float[Array, ""]
 
 
-class _NormalEquationsState(eqx.Module):
-    jtj: Array  # (n, n), J^T J at the last accepted point
-    jtr: Array  # (n,), J^T r there
-    y_zero: object  # zeros of the structure of y, to unflatten the step
-
-
-class _NormalEquationsDescent(optx.AbstractDescent):
-    """The damped-Newton (Levenberg–Marquardt) descent of `optimistix.LevenbergMarquardt`,
-    through the normal equations formed once per accepted point.
-
-    The step solves `(JᵀJ + λI) δ = Jᵀr`, `λ = 1 / step_size`, as optimistix's
-    `DampedNewtonDescent` with `lineax.Normal(lineax.Cholesky())` does, but `JᵀJ` (8×8) and
-    `Jᵀr` are computed in `query`, when a point is accepted, and only they are kept in the
-    descent's state. optimistix's own descent keeps a second copy of the whole `N × 8` Jacobian
-    there (carried and, under `jax.vmap`, selected through the solver's loop) and materialises it
-    and forms the normal equations again at every step, rejected ones included.
-
-    Everything is computed in the residuals' dtype: optimistix 0.1 creates the step size in JAX's
-    default float dtype, which with x64 enabled would otherwise turn a float32 problem float64.
-    """
-
-    def init(self, y, f_info_struct) -> _NormalEquationsState:
-        flat, _ = jax.flatten_util.ravel_pytree(y)
-        dtype = jnp.result_type(*jax.tree.leaves(f_info_struct.residual))
-        n = flat.size
-        return _NormalEquationsState(jnp.zeros((n, n), dtype), jnp.zeros(n, dtype),
-                                     jax.tree.map(jnp.zeros_like, y))
-
-    def query(self, y, f_info, state: _NormalEquationsState) -> _NormalEquationsState:
-        jac = f_info.jac.as_matrix()
-        residual = jnp.concatenate([jnp.ravel(r) for r in jax.tree.leaves(f_info.residual)])
-        return _NormalEquationsState(jac.T @ jac, jac.T @ residual, state.y_zero)
-
-    def step(self, step_size, state: _NormalEquationsState):
-        dtype = state.jtr.dtype
-        step_size = jnp.asarray(step_size, dtype)
-        # as optimistix: a vanishing step size means infinite damping (a zero step)
-        positive = step_size > jnp.finfo(dtype).eps
-        damping = jnp.where(positive, 1 / jnp.where(positive, step_size, 1), jnp.finfo(dtype).max)
-        factor = jax.scipy.linalg.cho_factor(state.jtj + damping * jnp.eye(state.jtr.size,
-                                                                          dtype=dtype))
-        delta = jax.scipy.linalg.cho_solve(factor, state.jtr)
-        unravel = jax.flatten_util.ravel_pytree(state.y_zero)[1]
-        return unravel(-delta), optx.RESULTS.successful
-
-
 def _loops_over_batches() -> bool:
     """Whether a batched solve loops over its items (`_solve_per_item`): on a single CPU device.
     With several devices the batch may be sharded across them, and a loop over it would gather
@@ -197,10 +151,11 @@ class _PerItemImplicitAdjoint(optx.ImplicitAdjoint):
 
 
 @functools.lru_cache(maxsize=32)
-def default_solver(dtype=jnp.float32, rtol: float | None = None,
-                   atol: float | None = None, norm=optx.rms_norm) -> optx.LevenbergMarquardt:
-    """The default solver: `optimistix.LevenbergMarquardt` with per-dtype tolerances, its descent
-    solving the 8×8 normal equations (`_NormalEquationsDescent`).
+def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | None = None,
+                   norm=optx.rms_norm) -> NormalEquationsLevenbergMarquardt:
+    """The default solver: Levenberg–Marquardt with per-dtype tolerances —
+    `NormalEquationsLevenbergMarquardt`, optimistix's `LevenbergMarquardt` iteration stepping
+    from the 8×8 normal equations, which the refinement's residual forms itself.
 
     float32: `rtol=1e-5, atol=1e-3`; float64: `rtol=1e-8, atol=1e-6` (either can be overridden).
     `norm`: the norm of optimistix's Cauchy test, which stops when both the corners' and the
@@ -218,12 +173,11 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None,
     dtype = jnp.dtype(dtype)
     default_rtol, default_atol = _DEFAULT_TOLERANCES.get(dtype, _DEFAULT_TOLERANCES[
         jnp.dtype(jnp.float32)])
-    solver = optx.LevenbergMarquardt(
+    return NormalEquationsLevenbergMarquardt(
         rtol=default_rtol if rtol is None else float(rtol),
         atol=default_atol if atol is None else float(atol),
         norm=norm,
     )
-    return eqx.tree_at(lambda s: s.descent, solver, _NormalEquationsDescent())
 
 
 class _Options(eqx.Module):
@@ -300,8 +254,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         )
         level_solver = (solver if k == len(stages) - 1 or coarse_solver is None
                         else coarse_solver)
+        # the residual's own normal equations, for the solver that steps from them
+        solver_options = ({"normal_equations": residual.normal_equations}
+                          if isinstance(level_solver, NormalEquationsLevenbergMarquardt) else None)
         sol = optx.least_squares(residual, level_solver, to_level(y, level), args=data,
-                                 max_steps=options.max_steps, throw=False, adjoint=adjoint)
+                                 options=solver_options, max_steps=options.max_steps,
+                                 throw=False, adjoint=adjoint)
         finite = jnp.all(jnp.isfinite(sol.value))
         # double where: a non-finite iterate never reaches the next level (nor its gradient)
         y = jnp.where(finite, from_level(jnp.where(finite, sol.value, 0.0), level), y)
@@ -385,8 +343,12 @@ def refine_corners(
     - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (128 px: 3, 256 px: 4).
       The template's coarsest level must keep a side of at least `MIN_LEVEL_SIZE` (8) pixels.
     - `solver`: any optimistix least-squares solver or minimiser; default
-      `default_solver(dtype, rtol, atol)` (Levenberg–Marquardt). Reuse the same object across
-      calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
+      `default_solver(dtype, rtol, atol)`: Levenberg–Marquardt, optimistix's iteration stepping
+      from the normal equations that the residual forms itself
+      (`NormalEquationsLevenbergMarquardt`; `optimistix.LevenbergMarquardt` with the same
+      tolerances and `norm=optimistix.rms_norm` runs the same iteration, in float64 step for
+      step, at 1.7-2x the time: 128-256 px, σ = 4, float32). Reuse the same object across calls
+      to avoid recompiling. `rtol`, `atol` only apply to the default solver.
     - `prefilter`: blur template and image before building the pyramids (the pyramid's 5-tap
       binomial kernel, as ECC's `gaussFiltSize=5`), which keeps noisy images from stalling the
       solver; the outer template pixels of every blurred level are down-weighted. The finest

@@ -49,6 +49,23 @@ def test_jacobian_matches_autodiff(loss, robust, blur_grid):
                                    atol=1e-12)
 
 
+@pytest.mark.parametrize("loss", ["ssd", "zncc"])
+def test_normal_equations_are_the_jacobians_and_only_formed_where_needed(loss):
+    residual = LevelResidual(0, S, S, loss, None, 0.02)
+    for corners in (INSIDE, PARTLY_OUTSIDE):
+        r, jac = jax.jit(residual.value_and_jacobian)(corners, DATA)
+        # `needed` as the solver's: a traced verdict on the residuals
+        for needed in (None, lambda r: jnp.sum(r) == jnp.sum(r)):
+            r_ne, jtj, jtr = residual.normal_equations(corners, DATA, needed)
+            np.testing.assert_allclose(r_ne, r, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(jtj, jac @ jac.T, rtol=1e-10, atol=1e-12)
+            np.testing.assert_allclose(jtr, jac @ r, rtol=1e-10, atol=1e-12)
+        r_ne, jtj, jtr = residual.normal_equations(corners, DATA,
+                                                   lambda r: jnp.sum(r) != jnp.sum(r))
+        np.testing.assert_allclose(r_ne, r, rtol=1e-12, atol=1e-12)
+        assert not np.any(jtj) and not np.any(jtr)
+
+
 def test_inside_ramp_tells_which_jacobian_is_formed():
     # INSIDE skips the validity's derivatives, PARTLY_OUTSIDE needs them (both are checked
     # against autodiff above)
