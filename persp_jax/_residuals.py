@@ -41,7 +41,7 @@ Speed on XLA:CPU (`_xla.py`): the template's own statistics are computed once pe
 once each, and the loss's sums read their operand through `before_reduction`. Together (with the
 tests' float64 agreement unchanged) one Jacobian of a 128-px template went from 1.9 to 1.1 ms;
 its normal equations, formed in `y`'s 8 coordinates rather than through H's 9 entries, now take
-0.73-0.8 ms.
+0.73-0.92 ms (run to run).
 """
 
 from __future__ import annotations

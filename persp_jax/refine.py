@@ -357,10 +357,10 @@ def refine_corners(
       the finest level is solved instead.
     - `polish`: with `prefilter`, `True` solves the finest level on the unfiltered images: exact,
       and the fastest on clean images, but on noisy ones the solve fits the noise, drawn towards
-      half-pixel shifts where bilinear interpolation averages it (median error 0.37-0.51 px in
+      half-pixel shifts where bilinear interpolation averages it (median error 0.37-0.50 px in
       `bench/RESULTS.md`, ECC 0.05-0.15). `False` blurs the warped image in the template's
       frame there (and the template alike), which keeps the optimum exact for any warp and is
-      not drawn by the noise (0.07-0.16 px), at the cost of blurring the Jacobian too: 1.2-1.3x
+      not drawn by the noise (0.07-0.16 px), at the cost of blurring the Jacobian too: 1.3-1.4x
       the time of a clean refinement. Pass `polish=False` for noisy images.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
