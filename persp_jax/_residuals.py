@@ -201,9 +201,8 @@ class LevelResidual(eqx.Module):
 
         if needed is None:
             return r, *formed()
-        shapes = jax.eval_shape(formed)
-        jtj, jtr = jax.lax.cond(needed(r), formed,
-                                lambda: tuple(jnp.zeros(a.shape, a.dtype) for a in shapes))
+        jtj, jtr = jax.lax.cond(needed(r), formed, lambda: (jnp.zeros((y.size, y.size), r.dtype),
+                                                            jnp.zeros(y.size, r.dtype)))
         return r, jtj, jtr
 
     def _linearisation(self, y: Array, data: LevelData) -> tuple[Array, Callable[[], Array]]:

@@ -137,6 +137,12 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                 return accept & ~terminate
 
             residual, jtj, jtr = normal_equations(state.y_eval, args, needed)
+            n = state.jtr.size
+            if jnp.shape(jtj) != (n, n) or jnp.shape(jtr) != (n,):
+                raise ValueError(
+                    f"`options['normal_equations']` must return (residuals, JᵀJ, Jᵀr) with JᵀJ "
+                    f"of shape ({n}, {n}) and Jᵀr of shape ({n},) for the {n} coordinates of "
+                    f"`y`, got shapes {jnp.shape(jtj)} and {jnp.shape(jtr)}")
         aux = fn(state.y_eval, args)[1]  # its residuals unused: XLA drops them
         dtype = state.jtr.dtype
         loss, accept, good, terminate = verdict(residual)

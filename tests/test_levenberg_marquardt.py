@@ -67,6 +67,16 @@ def test_unneeded_normal_equations_are_not_used():
     np.testing.assert_allclose(lazy_sol.value, solve(solver).value, rtol=1e-12)
 
 
+def test_normal_equations_of_the_wrong_shape_are_refused():
+    def transposed(p, data, needed):
+        r, jtj, jtr = curve_normal_equations(p, data, needed)
+        return r, jtj, jtr[:, None]
+
+    solver = NormalEquationsLevenbergMarquardt(rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match=r"normal_equations.*\(4,\).*\(4, 1\)"):
+        solve(solver, options={"normal_equations": transposed})
+
+
 def test_pytree_unknowns_and_residuals():
     def fn(p, data):
         r = curve_residuals(jnp.concatenate([p["decay"], p["wave"]]), data)
