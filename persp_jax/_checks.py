@@ -6,6 +6,10 @@ under `jax.jit` and raises readable `ValueError`/`TypeError`s naming the argumen
 
 from __future__ import annotations
 
+import math
+import operator
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -34,36 +38,156 @@ def compute_dtype(*dtypes) -> tuple[np.dtype, np.dtype]:
     return promoted, promoted
 
 
-def _check_numeric(x, name: str) -> None:
-    dtype = _dtype_of(x)
+def _describe(x) -> str:
+    text = repr(x)
+    return f"{type(x).__name__} {text[:60] + '...' if len(text) > 60 else text}"
+
+
+def as_array(x, name: str, *, allow_bool: bool = False):
+    """`x` as an array of real numbers, or a `TypeError` naming `name`.
+
+    JAX arrays, tracers and NumPy arrays are returned as they are (no copy, no device transfer);
+    anything else goes through `np.asarray` (`jnp.asarray` for a sequence holding tracers).
+    Refused: strings, `None`, dicts and other objects, ragged nested sequences, and arrays of
+    complex, object, string or (unless `allow_bool`) bool dtype. Only the type, shape and dtype
+    are looked at, so this is a trace-time check under `jax.jit`.
+    """
+    expected = "a real floating or integer array" + (" (or bool)" if allow_bool else "")
+    if isinstance(x, (jax.Array, np.ndarray)):
+        a = x
+    elif isinstance(x, (str, bytes, dict, set)) or x is None:
+        raise TypeError(f"`{name}` must be {expected}, got {_describe(x)}")
+    else:
+        try:
+            a = np.asarray(x)
+        except (TypeError, ValueError):
+            try:  # a sequence of JAX arrays or tracers
+                a = jnp.asarray(x)
+            except (TypeError, ValueError):
+                raise TypeError(
+                    f"`{name}` must be {expected} (a nested sequence of numbers of one shape), "
+                    f"got {_describe(x)}"
+                ) from None
+    dtype = jnp.dtype(a.dtype)
     if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)
-            or dtype == jnp.bool_):
-        raise TypeError(f"`{name}` must be a real floating or integer array, got dtype {dtype}")
+            or (allow_bool and dtype == jnp.bool_)):
+        got = f"{_describe(x)} of dtype {dtype}" if dtype.kind in "OUS" else f"dtype {dtype}"
+        raise TypeError(f"`{name}` must be {expected}, got {got}")
+    return a
 
 
-def check_trailing(x, name: str, trailing: tuple[int | None, ...], what: str) -> None:
-    """Raise if `x` does not end in the dims `trailing` (None matches any size)."""
-    _check_numeric(x, name)
-    shape = jnp.shape(x)
+def check_trailing(x, name: str, trailing: tuple[int | None, ...], what: str):
+    """`x` as an array (see `as_array`), checked to end in the dims `trailing` (None matches any
+    size); `what` is the expected shape as the message shows it."""
+    a = as_array(x, name)
+    shape = tuple(a.shape)
     ok = len(shape) >= len(trailing) and all(
         want is None or got == want
         for got, want in zip(shape[len(shape) - len(trailing):], trailing, strict=True)
     )
     if not ok:
-        raise ValueError(f"`{name}` must have shape {what}, got shape {tuple(shape)}")
+        raise ValueError(f"`{name}` must have shape {what}, got shape {shape}")
+    return a
 
 
 def as_points(x, name: str, n: int | None = None) -> Array:
     """Check `x` is `(..., n, 2)` (any n if None) and return it as an array."""
     what = f"(..., {n}, 2)" if n is not None else "(..., N, 2)"
-    check_trailing(x, name, (n, 2), what)
-    return jnp.asarray(x)
+    return jnp.asarray(check_trailing(x, name, (n, 2), what))
 
 
 def as_matrix3(x, name: str) -> Array:
     """Check `x` is `(..., 3, 3)` and return it as an array."""
-    check_trailing(x, name, (3, 3), "(..., 3, 3)")
-    return jnp.asarray(x)
+    return jnp.asarray(check_trailing(x, name, (3, 3), "(..., 3, 3)"))
+
+
+def as_image(x, name: str, *, batched: bool = False):
+    """`x` checked to be an image: `(H, W)` or `(H, W, C)`, or with `batched` `(H, W)` or
+    `(..., H, W, C)`; real floating, integer or bool; at least one pixel and one channel.
+
+    Returned as `as_array` returns it (a NumPy array stays one).
+    """
+    a = as_array(x, name, allow_bool=True)
+    what = "(H, W) or (..., H, W, C)" if batched else "(H, W) or (H, W, C)"
+    if a.ndim < 2 or (a.ndim > 3 and not batched):
+        hint = "" if batched else "; use jax.vmap for batches"
+        raise ValueError(f"`{name}` must have shape {what}, got shape {tuple(a.shape)}{hint}")
+    dims = a.shape if a.ndim == 2 else a.shape[-3:]
+    if min(dims) < 1:
+        raise ValueError(f"`{name}` must have at least one pixel and one channel, got shape "
+                         f"{tuple(a.shape)}")
+    return a
+
+
+def check_int(value, name: str, minimum: int = 1) -> int:
+    """`value` as a Python int `>= minimum`; bools, floats, strings and traced values are
+    refused with a `ValueError` naming `name`."""
+    try:
+        ok = not isinstance(value, (bool, np.bool_)) and operator.index(value) >= minimum
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"`{name}` must be an integer >= {minimum}, got {_describe(value)}")
+    return operator.index(value)
+
+
+def check_levels(levels, name: str = "levels") -> int:
+    """The number of pyramid levels: an integer >= 1."""
+    return check_int(levels, name, 1)
+
+
+def check_out_shape(out_shape, name: str = "out_shape") -> tuple[int, int]:
+    """`(height, width)`: two positive integers (not bools)."""
+    try:
+        dims = tuple(out_shape)
+        ok = len(dims) == 2 and all(
+            not isinstance(d, (bool, np.bool_)) and operator.index(d) > 0 for d in dims
+        )
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"`{name}` must be two positive ints (height, width), got {out_shape!r}")
+    return operator.index(dims[0]), operator.index(dims[1])
+
+
+def check_real(value, name: str, *, low: float | None = None, high: float | None = None,
+               low_open: bool = False) -> float:
+    """`value` as a Python float: a finite real number (a Python or NumPy scalar, or a concrete
+    0-d array) within `[low, high]` (`(low, high]` with `low_open`)."""
+    number = None
+    try:
+        if not isinstance(value, (bool, np.bool_, str, bytes)) and not np.iscomplexobj(value):
+            number = float(value) if np.ndim(value) == 0 else None
+    except (TypeError, ValueError, jax.errors.ConcretizationTypeError):
+        pass
+    ok = number is not None and math.isfinite(number)
+    ok = ok and (low is None or number > low or (number == low and not low_open))
+    ok = ok and (high is None or number <= high)
+    if not ok:
+        interval = "" if low is None and high is None else (
+            f" in {'(' if low_open else '['}{'-inf' if low is None else low}, "
+            f"{'inf' if high is None else high}]")
+        raise ValueError(f"`{name}` must be a finite real number{interval}, got "
+                         f"{_describe(value)}")
+    return number
+
+
+def check_bool(value, name: str) -> bool:
+    """`value` as a Python bool (a Python or NumPy bool)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"`{name}` must be True or False, got {_describe(value)}")
+    return bool(value)
+
+
+def check_dtype(dtype, name: str = "dtype") -> np.dtype:
+    """A real floating or integer dtype, as `np.dtype`."""
+    try:
+        d = jnp.dtype(dtype)
+    except TypeError:
+        d = None
+    if d is None or not (jnp.issubdtype(d, jnp.floating) or jnp.issubdtype(d, jnp.integer)):
+        raise TypeError(f"`{name}` must be a real floating or integer dtype, got {dtype!r}")
+    return d
 
 
 def broadcast_batch(name_a: str, shape_a, name_b: str, shape_b) -> tuple[int, ...]:
@@ -77,10 +201,96 @@ def broadcast_batch(name_a: str, shape_a, name_b: str, shape_b) -> tuple[int, ..
         ) from None
 
 
-def check_choice(value, name: str, choices: tuple[str, ...]) -> str:
-    if value not in choices:
-        raise ValueError(f"`{name}` must be one of {choices}, got {value!r}")
+def check_choice(value, name: str, choices: tuple):
+    """`value` if it is one of `choices` (strings, or None); any other value, of any type, is a
+    `ValueError` naming `name`."""
+    if not any(value is c or (isinstance(value, str) and value == c) for c in choices):
+        raise ValueError(f"`{name}` must be one of {choices}, got {_describe(value)}")
     return value
+
+
+def check_pixel_arrays(*, template, warped, mask, valid, robust_scale):
+    """The arrays of a per-pixel loss, checked: `template` and `warped` `(N, C)` of one shape,
+    `mask` and `valid` `(N,)`, `robust_scale` a real scalar (it may be traced). Returned as JAX
+    arrays, integers and bools promoted to the default float dtype."""
+    arrays = {"template": template, "warped": warped, "mask": mask, "valid": valid}
+    arrays = {k: jnp.asarray(as_array(v, k, allow_bool=k in ("mask", "valid")))
+              for k, v in arrays.items()}
+    t = arrays["template"]
+    if t.ndim != 2:
+        raise ValueError(f"`template` must have shape (N, C), got shape {t.shape}")
+    n = t.shape[0]
+    expected = {"warped": t.shape, "mask": (n,), "valid": (n,)}
+    for k, shape in expected.items():
+        if arrays[k].shape != shape:
+            raise ValueError(f"`{k}` must have shape {shape} (`template` is {t.shape}), got shape "
+                             f"{arrays[k].shape}")
+    scale = as_array(robust_scale, "robust_scale")
+    if np.ndim(scale) != 0:
+        raise ValueError(f"`robust_scale` must be a scalar, got shape {np.shape(scale)}")
+    return tuple(a if jnp.issubdtype(a.dtype, jnp.floating)
+                 else a.astype(compute_dtype(a.dtype)[0]) for a in arrays.values())
+
+
+# ---------------------------------------------------------------------------------------------
+# Memory
+# ---------------------------------------------------------------------------------------------
+
+MEMORY_ENV = "PERSP_JAX_MAX_BYTES"
+
+
+def memory_limit() -> float:
+    """The bytes a single call may plan to allocate: `$PERSP_JAX_MAX_BYTES` if set (a number of
+    bytes such as `4e9`, or `inf` to switch the check off), else the memory of JAX's default
+    device (a GPU's allocator limit, the machine's physical memory on CPU)."""
+    text = os.environ.get(MEMORY_ENV)
+    if text is not None:
+        try:
+            limit = float(text)
+        except ValueError:
+            limit = float("nan")
+        if not limit > 0:
+            raise ValueError(f"environment variable {MEMORY_ENV} must be a positive number of "
+                             f"bytes or 'inf', got {text!r}")
+        return limit
+    stats = jax.devices()[0].memory_stats() or {}
+    if "bytes_limit" in stats:
+        return float(stats["bytes_limit"])
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.3g} GiB"
+
+
+def check_memory(nbytes: float, name: str, what: str) -> None:
+    """Raise a `ValueError` naming `name` when `nbytes` (the estimated peak of `what`) exceeds
+    `memory_limit()`."""
+    limit = memory_limit()
+    if nbytes > limit:
+        raise ValueError(
+            f"`{name}`: {what} needs about {_gib(nbytes)}, more than the {_gib(limit)} allowed; "
+            f"set the environment variable {MEMORY_ENV} to a larger number of bytes (or 'inf') "
+            "to try anyway"
+        )
+
+
+# Peak bytes per output pixel of one warp, in units of the compute dtype's size (`a + b·C` for C
+# channels), plus the 1-byte mask: measured on XLA:CPU (peak resident memory, and the compiled
+# program's temporaries) for 2-D and 3-channel images. Run op by op, every intermediate of the
+# sampler is materialised; compiled, the sampling fuses into one loop.
+_WARP_BYTES_EAGER = {"nearest": (3.5, 2.0), "bilinear": (7.5, 4.0), "bicubic": (28.0, 40.0)}
+_WARP_BYTES_TRACED = {"nearest": (1.25, 1.0), "bilinear": (1.25, 1.0), "bicubic": (2.5, 1.0)}
+
+
+def check_warp_memory(out_shape: tuple[int, int], batch: tuple[int, ...], channels: int,
+                      mode: str, dtype, traced: bool) -> None:
+    """Refuse a warp to `out_shape` whose estimated peak memory exceeds `memory_limit()`."""
+    a, b = (_WARP_BYTES_TRACED if traced else _WARP_BYTES_EAGER)[mode]
+    pixels = math.prod(out_shape) * math.prod(batch)
+    nbytes = pixels * ((a + b * channels) * jnp.dtype(dtype).itemsize + 1)
+    shape = tuple(batch) + tuple(out_shape) + ((channels,) if channels > 1 else ())
+    check_memory(nbytes, "out_shape", f"a {mode} warp to an output of shape {shape}")
 
 
 def widened_call(fn, *arrays: Array):

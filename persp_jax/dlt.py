@@ -49,7 +49,14 @@ import numpy as np
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
-from ._checks import as_points, broadcast_batch, check_trailing, compute_dtype, widened_call
+from ._checks import (
+    as_points,
+    broadcast_batch,
+    check_bool,
+    check_trailing,
+    compute_dtype,
+    widened_call,
+)
 from .synthesis import Mat3, _finish, _matmul, _unstack
 
 __all__ = ["check_correspondences", "homography_from_points"]
@@ -250,6 +257,7 @@ def homography_from_points(
     zero gradient, where the set is degenerate (collinear, fewer than 4 points in general position,
     NaN/Inf, negative or all-zero weights) — and the flag, if asked.
     """
+    check_bool(return_valid, "return_valid")
     s, d, w, out_dtype, eps = _prepare(src, dst, weights)
     h, diagnosis = widened_call(lambda s, d, w: _fit(s, d, w, eps), s, d, w)
     h = h.astype(out_dtype)

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import Float
 
-from ._checks import check_choice
+from ._checks import check_choice, check_pixel_arrays
 from ._xla import before_reduction
 
 __all__ = ["LOSSES", "ROBUST", "photometric_residuals", "pixel_residuals", "residual_statistics",
@@ -109,6 +109,8 @@ def photometric_residuals(
     """
     check_choice(loss, "loss", LOSSES)
     check_choice(robust, "robust", ROBUST)
+    template, warped, mask, valid = check_pixel_arrays(
+        template=template, warped=warped, mask=mask, valid=valid, robust_scale=robust_scale)
     stats = residual_statistics(template, warped, mask, valid, loss=loss)
     return pixel_residuals(template, warped, mask, valid, stats,
                            template_statistics(template, mask), loss=loss, robust=robust,

@@ -24,7 +24,7 @@ import numpy as np
 from jax import Array
 from jaxtyping import ArrayLike, Float
 
-from ._checks import compute_dtype
+from ._checks import as_image, check_int, check_levels, compute_dtype
 
 __all__ = ["MIN_LEVEL_SIZE", "blur", "default_levels", "from_level", "gaussian_pyramid", "pyr_down",
            "to_level"]
@@ -52,7 +52,8 @@ def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -
     `L = 1 + floor(log2(min(height, width) / coarsest))`, at least 1. With the default 24:
     64 px -> 2 levels, 128 px -> 3, 256 px -> 4, 512 px -> 5.
     """
-    side = min(int(height), int(width))
+    side = min(check_int(height, "height"), check_int(width, "width"))
+    coarsest = check_int(coarsest, "coarsest")
     if side < 2 * coarsest:
         return 1
     return 1 + int(math.floor(math.log2(side / coarsest)))
@@ -119,9 +120,7 @@ def blur(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "H W *C"]:
 
     **Arguments:** `image`, shape `(H, W)` or `(H, W, C)`. **Returns:** the same shape.
     """
-    img = jnp.asarray(image)
-    if img.ndim not in (2, 3):
-        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    img = jnp.asarray(as_image(image, "image"))
     dtype, out_dtype = compute_dtype(img.dtype)
     return blur_axes(img.astype(dtype), (0, 1)).astype(out_dtype)
 
@@ -135,9 +134,7 @@ def pyr_down(image: Float[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
     input at `[2i, 2j]`, so a point `p` of the input is at `p / 2` in the output. Integer images
     are promoted to the default float dtype, float16/bfloat16 are computed in float32.
     """
-    img = jnp.asarray(image)
-    if img.ndim not in (2, 3):
-        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    img = jnp.asarray(as_image(image, "image"))
     dtype, out_dtype = compute_dtype(img.dtype)
     return _blur_axis(_blur_axis(img.astype(dtype), 0, 2), 1, 2).astype(out_dtype)
 
@@ -152,11 +149,8 @@ def gaussian_pyramid(image: Float[ArrayLike, "H W *C"], levels: int) -> list[Arr
     **Returns:** a list of `levels` arrays; level `l` has shape about `(H / 2**l, W / 2**l)`, and a
     level-0 point `p` lies at `to_level(p, l) = p / 2**l` in it.
     """
-    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
-        raise ValueError(f"`levels` must be an integer >= 1, got {levels!r}")
-    img = jnp.asarray(image)
-    if img.ndim not in (2, 3):
-        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    levels = check_levels(levels)
+    img = jnp.asarray(as_image(image, "image"))
     dtype, _ = compute_dtype(img.dtype)
     pyramid = [img.astype(dtype)]
     for _ in range(levels - 1):
@@ -174,11 +168,8 @@ def prefiltered_levels(image: Float[ArrayLike, "H W *C"], levels: int) -> list[A
     **Arguments:** `image` `(H, W)` or `(H, W, C)`, `levels` >= 1. **Returns:** `levels - 1`
     arrays, as `gaussian_pyramid`'s levels 1 on.
     """
-    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
-        raise ValueError(f"`levels` must be an integer >= 1, got {levels!r}")
-    img = jnp.asarray(image)
-    if img.ndim not in (2, 3):
-        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
+    levels = check_levels(levels)
+    img = jnp.asarray(as_image(image, "image"))
     if levels == 1:
         return []
     dtype, _ = compute_dtype(img.dtype)

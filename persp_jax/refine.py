@@ -27,7 +27,17 @@ import optimistix as optx
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from ._checks import check_choice, check_trailing, compute_dtype
+from ._checks import (
+    as_array,
+    as_image,
+    check_bool,
+    check_choice,
+    check_int,
+    check_levels,
+    check_real,
+    check_trailing,
+    compute_dtype,
+)
 from ._residuals import LevelResidual, level_data
 from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
 from .losses import LOSSES, ROBUST
@@ -296,12 +306,7 @@ def _as_hwc(x) -> Array:
 def _as_image(x, name: str):
     """`x` as an array (a NumPy one unless it already is a JAX array or tracer), checked to be an
     `(H, W)` or `(H, W, C)` real image; its `(H, W, C)` shape."""
-    a = x if isinstance(x, (jax.Array, np.ndarray)) else np.asarray(x)
-    if a.ndim not in (2, 3):
-        raise ValueError(f"`{name}` must have shape (H, W) or (H, W, C), got shape {a.shape}; "
-                         "use jax.vmap for batches")
-    if not (jnp.issubdtype(a.dtype, jnp.floating) or jnp.issubdtype(a.dtype, jnp.integer)):
-        raise TypeError(f"`{name}` must be a real floating or integer array, got {a.dtype}")
+    a = as_image(x, name)
     return a, tuple(a.shape) if a.ndim == 3 else tuple(a.shape) + (1,)
 
 
@@ -391,8 +396,7 @@ def refine_corners(
             f"`template` {tuple(t.shape)} and `image` {tuple(img.shape)} must have the same "
             "number of channels"
         )
-    check_trailing(corners, "corners", (4, 2), "(4, 2)")
-    c = corners if isinstance(corners, (jax.Array, np.ndarray)) else np.asarray(corners)
+    c = check_trailing(corners, "corners", (4, 2), "(4, 2)")
     if c.ndim != 2:
         raise ValueError(f"`corners` must have shape (4, 2), got shape {c.shape}; use jax.vmap "
                          "for batches")
@@ -403,8 +407,7 @@ def refine_corners(
     check_choice(robust, "robust", ROBUST)
     if levels is None:
         levels = default_levels(height, width)
-    if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
-        raise ValueError(f"`levels` must be an integer >= 1, got {levels!r}")
+    levels = check_levels(levels)
     coarsest = min(height, width) / 2 ** (levels - 1)
     if coarsest < MIN_LEVEL_SIZE:
         most = max(0, int(np.floor(np.log2(min(height, width) / MIN_LEVEL_SIZE)))) + 1
@@ -414,24 +417,30 @@ def refine_corners(
             f"`template` of size {(height, width)} is too small for {levels} pyramid levels: its "
             f"coarsest level would have a side of {coarsest:g} px, under {MIN_LEVEL_SIZE}; {hint}"
         )
-    if not isinstance(max_steps, int) or max_steps < 1:
-        raise ValueError(f"`max_steps` must be a positive integer, got {max_steps!r}")
+    max_steps = check_int(max_steps, "max_steps")
     dtype, _ = compute_dtype(t.dtype, img.dtype, c.dtype)
     m = None
     if mask is not None:
-        m = mask if isinstance(mask, (jax.Array, np.ndarray)) else np.asarray(mask)
+        m = as_array(mask, "mask", allow_bool=True)
         if tuple(m.shape) != (height, width):
             raise ValueError(f"`mask` must have the template's shape {(height, width)}, got "
                              f"{tuple(m.shape)}")
+    rtol = None if rtol is None else check_real(rtol, "rtol", low=0, low_open=True)
+    atol = None if atol is None else check_real(atol, "atol", low=0, low_open=True)
     coarse_solver = None
     if solver is None:
         solver = default_solver(dtype, rtol, atol)
         # the solves before the last only need to bring the corners into the next one's basin
         coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
                                        solver.atol * _COARSE_TOLERANCE_FACTOR, _COARSE_NORM)
+    elif not isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+        raise TypeError("`solver` must be an optimistix least-squares solver or minimiser, got "
+                        f"{type(solver).__name__}")
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
-    options = _Options(dtype, levels, loss, robust, float(robust_scale), max_steps,
-                       float(min_coverage), bool(prefilter), bool(polish))
+    options = _Options(dtype, levels, loss, robust,
+                       check_real(robust_scale, "robust_scale", low=0, low_open=True), max_steps,
+                       check_real(min_coverage, "min_coverage", low=0, high=1),
+                       check_bool(prefilter, "prefilter"), check_bool(polish, "polish"))
     return _refine_jit(t, img, c, m, solver, coarse_solver, options)

@@ -46,7 +46,7 @@ from jax import Array
 from jax.custom_derivatives import SymbolicZero
 from jaxtyping import ArrayLike, Bool, Float, Shaped
 
-from ._checks import check_choice, compute_dtype
+from ._checks import as_array, as_image, check_choice, compute_dtype
 
 __all__ = ["MODES", "PADDINGS", "sample", "sample_with_gradient", "sampling_dtypes"]
 
@@ -399,20 +399,10 @@ def sample(
     """
     check_choice(mode, "mode", MODES)
     check_choice(padding, "padding", PADDINGS)
-    img = jnp.asarray(image)
-    if img.ndim not in (2, 3):
-        raise ValueError(f"`image` must have shape (H, W) or (H, W, C), got shape {img.shape}")
-    if not (jnp.issubdtype(img.dtype, jnp.floating) or jnp.issubdtype(img.dtype, jnp.integer)
-            or img.dtype == jnp.bool_):
-        raise TypeError(f"`image` must be a real floating or integer array, got dtype {img.dtype}")
-    if img.shape[0] < 1 or img.shape[1] < 1:
-        raise ValueError(f"`image` must have at least one pixel, got shape {img.shape}")
-    x, y = jnp.asarray(x), jnp.asarray(y)
+    img = jnp.asarray(as_image(image, "image"))
+    x, y = jnp.asarray(as_array(x, "x")), jnp.asarray(as_array(y, "y"))
     if x.shape != y.shape:
         raise ValueError(f"`x` and `y` must have the same shape, got {x.shape} and {y.shape}")
-    for name, c in (("x", x), ("y", y)):
-        if not (jnp.issubdtype(c.dtype, jnp.floating) or jnp.issubdtype(c.dtype, jnp.integer)):
-            raise TypeError(f"`{name}` must be a real array, got dtype {c.dtype}")
     dtype, out_dtype = sampling_dtypes(img.dtype, x.dtype, y.dtype)
     channels = img.shape[2:]
     img = img.astype(dtype).reshape(img.shape[:2] + (-1,))
@@ -431,7 +421,7 @@ def sample(
 
 
 def _fill_vector(fill_value, channels: int, dtype) -> Array:
-    fill = jnp.asarray(fill_value, dtype)
+    fill = jnp.asarray(as_array(fill_value, "fill_value"), dtype)
     if fill.ndim > 1 or (fill.ndim == 1 and fill.shape[0] not in (1, channels)):
         raise ValueError(
             f"`fill_value` must be a scalar or have shape ({channels},), got shape {fill.shape}"

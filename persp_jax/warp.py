@@ -23,7 +23,6 @@ is then the padding's "nothing" value (0, or `fill_value`), finite, with zero gr
 
 from __future__ import annotations
 
-import operator
 from typing import Literal
 
 import jax
@@ -31,7 +30,17 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Shaped
 
-from ._checks import as_matrix3, as_points, broadcast_batch, check_choice
+from ._checks import (
+    as_image,
+    as_matrix3,
+    as_points,
+    broadcast_batch,
+    check_bool,
+    check_choice,
+    check_dtype,
+    check_out_shape,
+    check_warp_memory,
+)
 from .sampling import MODES, PADDINGS, sample, sampling_dtypes
 from .synthesis import adjugate, quad_to_quad
 
@@ -41,40 +50,13 @@ __all__ = ["rectify", "template_corners", "warp_perspective"]
 Warped = Float[Array, "..."]
 
 
-def _check_out_shape(out_shape) -> tuple[int, int]:
-    try:
-        dims = tuple(out_shape)
-        ok = len(dims) == 2 and all(
-            not isinstance(d, bool) and operator.index(d) > 0 for d in dims
-        )
-    except TypeError:
-        ok = False
-    if not ok:
-        raise ValueError(
-            f"`out_shape` must be two positive ints (height, width), got {out_shape!r}"
-        )
-    return int(dims[0]), int(dims[1])
-
-
-def _check_image(image) -> Array:
-    img = jnp.asarray(image)
-    if img.ndim < 2:
-        raise ValueError(
-            f"`image` must have shape (..., H, W) or (..., H, W, C), got shape {img.shape}"
-        )
-    if not (jnp.issubdtype(img.dtype, jnp.floating) or jnp.issubdtype(img.dtype, jnp.integer)
-            or img.dtype == jnp.bool_):
-        raise TypeError(f"`image` must be a real floating or integer array, got dtype {img.dtype}")
-    return img
-
-
 def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4 2"]:
     """The corners of an `(h, w)` template at pixel centres: `(0,0), (w-1,0), (w-1,h-1), (0,h-1)`.
 
     **Returns:** shape `(4, 2)`, `(x, y)` points, in `dtype`.
     """
-    h, w = _check_out_shape(out_shape)
-    return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype)
+    h, w = check_out_shape(out_shape)
+    return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], check_dtype(dtype))
 
 
 def _backproject(h: Array, front: Array, out_shape: tuple[int, int], dtype) -> tuple[Array, Array]:
@@ -132,14 +114,17 @@ def _broadcast_vmap(fn, batch: tuple[int, ...], *args: Array):
 
 def _warp(img, h, front, out_shape, channels_axis, mode, padding, fill_value, return_mask):
     """The shared body of `warp_perspective` and `rectify`, after the argument checks."""
-    out_shape = _check_out_shape(out_shape)
+    out_shape = check_out_shape(out_shape)
     check_choice(mode, "mode", MODES)
     check_choice(padding, "padding", PADDINGS)
+    check_bool(return_mask, "return_mask")
     spatial = 3 if channels_axis else 2
     image_batch = img.shape[: img.ndim - spatial]
     h_batch = h.shape[:-2]
     batch = broadcast_batch("image", image_batch, "H", h_batch)
     compute, _ = sampling_dtypes(img.dtype, h.dtype)
+    check_warp_memory(out_shape, batch, img.shape[-1] if channels_axis else 1, mode, compute,
+                      isinstance(img, jax.core.Tracer) or isinstance(h, jax.core.Tracer))
     h = h.astype(compute)
     # not broadcast to the batch: size-1 axes go to vmap unbatched, and under explicit sharding
     # a broadcast constant would be an unsharded batch axis beside the sharded ones
@@ -203,7 +188,7 @@ def warp_perspective(
     batch dims that do not broadcast, a bad `out_shape`, `mode` or `padding`; `TypeError` for
     non-numeric input.
     """
-    img = _check_image(image)
+    img = jnp.asarray(as_image(image, "image", batched=True))
     h = as_matrix3(H, "H")
     height, width = img.shape[-3:-1] if img.ndim >= 3 else img.shape
     front = jnp.asarray([(width - 1) / 2, (height - 1) / 2])
@@ -234,7 +219,7 @@ def rectify(
     unknown = set(warp_kwargs) - {"mode", "padding", "fill_value", "return_mask"}
     if unknown:
         raise TypeError(f"rectify() got unexpected keyword arguments {sorted(unknown)}")
-    img = _check_image(image)
+    img = jnp.asarray(as_image(image, "image", batched=True))
     q = as_points(quad, "quad", 4)
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(sampling_dtypes(img.dtype)[0])
