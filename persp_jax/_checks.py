@@ -280,17 +280,24 @@ def check_memory(nbytes: float, name: str, what: str) -> None:
 # program's temporaries) for 2-D and 3-channel images. Run op by op, every intermediate of the
 # sampler is materialised; compiled, the sampling fuses into one loop.
 _WARP_BYTES_EAGER = {"nearest": (3.5, 2.0), "bilinear": (7.5, 4.0), "bicubic": (28.0, 40.0)}
-_WARP_BYTES_TRACED = {"nearest": (1.25, 1.0), "bilinear": (1.25, 1.0), "bicubic": (2.5, 1.0)}
+_WARP_BYTES_TRACED = {"nearest": (1.5, 1.0), "bilinear": (1.5, 1.0), "bicubic": (2.5, 1.0)}
+
+
+def warp_bytes(out_shape: tuple[int, int], batch: tuple[int, ...], channels: int, mode: str,
+               dtype, traced: bool) -> float:
+    """The estimated peak bytes of one forward warp to `out_shape` (`traced`: under a
+    transformation such as `jax.jit`, where XLA fuses the sampling; else run op by op)."""
+    a, b = (_WARP_BYTES_TRACED if traced else _WARP_BYTES_EAGER)[mode]
+    pixels = math.prod(out_shape) * math.prod(batch)
+    return pixels * ((a + b * channels) * jnp.dtype(dtype).itemsize + 1)
 
 
 def check_warp_memory(out_shape: tuple[int, int], batch: tuple[int, ...], channels: int,
                       mode: str, dtype, traced: bool) -> None:
     """Refuse a warp to `out_shape` whose estimated peak memory exceeds `memory_limit()`."""
-    a, b = (_WARP_BYTES_TRACED if traced else _WARP_BYTES_EAGER)[mode]
-    pixels = math.prod(out_shape) * math.prod(batch)
-    nbytes = pixels * ((a + b * channels) * jnp.dtype(dtype).itemsize + 1)
-    shape = tuple(batch) + tuple(out_shape) + ((channels,) if channels > 1 else ())
-    check_memory(nbytes, "out_shape", f"a {mode} warp to an output of shape {shape}")
+    nbytes = warp_bytes(out_shape, batch, channels, mode, dtype, traced)
+    size = " x ".join(str(n) for n in (*batch, *out_shape))
+    check_memory(nbytes, "out_shape", f"a {mode} warp to {size} pixels of {channels} channel(s)")
 
 
 def widened_call(fn, *arrays: Array):

@@ -37,6 +37,7 @@ from ._checks import (
     as_matrix3,
     as_points,
     broadcast_batch,
+    check_bool,
     check_choice,
     compute_dtype,
     widened_call,
@@ -490,6 +491,7 @@ def transform_points(
 
     **Returns:** shape `broadcast(...) + (N, 2)` (and the mask if asked).
     """
+    check_bool(return_valid, "return_valid")
     h = as_matrix3(homography, "homography")
     p = as_points(points, "points")
     broadcast_batch("homography", h.shape[:-2], "points", p.shape[:-2])
