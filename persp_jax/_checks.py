@@ -150,8 +150,8 @@ def check_out_shape(out_shape, name: str = "out_shape") -> tuple[int, int]:
     return operator.index(dims[0]), operator.index(dims[1])
 
 
-def check_real(value, name: str, *, low: float | None = None, high: float | None = None,
-               low_open: bool = False) -> float:
+def check_real(value, name: str, *, low: float | int | None = None,
+               high: float | int | None = None, low_open: bool = False) -> float:
     """`value` as a Python float: a finite real number (a Python or NumPy scalar, or a concrete
     0-d array) within `[low, high]` (`(low, high]` with `low_open`)."""
     number = None
@@ -279,7 +279,7 @@ def check_memory(nbytes: float, name: str, what: str) -> None:
 # channels), plus the 1-byte mask: measured on XLA:CPU (peak resident memory, and the compiled
 # program's temporaries) for 2-D and 3-channel images. Run op by op, every intermediate of the
 # sampler is materialised; compiled, the sampling fuses into one loop.
-_WARP_BYTES_EAGER = {"nearest": (3.5, 2.0), "bilinear": (7.5, 4.0), "bicubic": (28.0, 40.0)}
+_WARP_BYTES_EAGER = {"nearest": (6.0, 1.5), "bilinear": (7.5, 4.0), "bicubic": (28.0, 40.0)}
 _WARP_BYTES_TRACED = {"nearest": (1.5, 1.0), "bilinear": (1.5, 1.0), "bicubic": (2.5, 1.0)}
 
 

@@ -184,9 +184,14 @@ def warp_perspective(
     and reverse mode, under `jit` and `vmap`; gradients are never NaN (see `sampling.sample`).
     Differentiating w.r.t. `H` alone does no scatter into the image.
 
-    **Raises** at trace time: `ValueError` for an image of rank < 2, `H` not `(..., 3, 3)`,
-    batch dims that do not broadcast, a bad `out_shape`, `mode` or `padding`; `TypeError` for
-    non-numeric input.
+    **Raises** at trace time: `ValueError` for an image of rank < 2 or without pixels, `H` not
+    `(..., 3, 3)`, batch dims that do not broadcast, a bad `out_shape`, `mode` or `padding`;
+    `TypeError` for non-numeric input (strings, `None`, ragged lists, complex dtypes).
+    `ValueError` also for an `out_shape` whose warp would need more memory than the default
+    device has (estimated from the output size, channels, mode and dtype: output, mask and the
+    sampler's intermediates, which run op by op are several times those of a `jit`-compiled
+    warp). The environment variable `PERSP_JAX_MAX_BYTES` sets that limit instead: a number of
+    bytes (`4e9`), or `inf` to switch the check off.
     """
     img = jnp.asarray(as_image(image, "image", batched=True))
     h = as_matrix3(H, "H")
@@ -214,7 +219,8 @@ def rectify(
     broadcasting against the image's; `out_shape` `(h, w)`; `warp_kwargs`: `mode`, `padding`,
     `fill_value`, `return_mask` of `warp_perspective`.
 
-    **Returns:** as `warp_perspective`. Differentiable w.r.t. `image` and `quad`.
+    **Returns:** as `warp_perspective`. Differentiable w.r.t. `image` and `quad`. **Raises** as
+    `warp_perspective` (including its memory limit, `PERSP_JAX_MAX_BYTES`).
     """
     unknown = set(warp_kwargs) - {"mode", "padding", "fill_value", "return_mask"}
     if unknown:

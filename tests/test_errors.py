@@ -260,9 +260,12 @@ def test_other_options_name_the_argument(fn, arg, bad):
 
 
 def test_numpy_and_jax_scalars_are_options():
-    result = call("refine_corners", rtol=np.float32(1e-4), atol=jnp.asarray(1e-3),
-                  min_coverage=np.float64(0.5), max_steps=np.int64(2), prefilter=np.bool_(True))
+    # the defaults' values, so the compiled solve of `CALLS` is reused
+    result = call("refine_corners", robust_scale=jnp.asarray(0.02), min_coverage=np.float64(0.25),
+                  max_steps=np.int64(2), prefilter=np.bool_(True))
     assert np.isfinite(np.asarray(result.corners)).all()
+    assert _checks.check_real(np.float32(1e-4), "rtol", low=0, low_open=True) == np.float32(1e-4)
+    assert _checks.check_real(jnp.asarray(1e-3), "atol", low=0, low_open=True) == 1e-3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -317,7 +320,8 @@ def test_python_lists_and_integer_arrays_work(fn):
     as_lists = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in CALLS[fn].items()}
     as_ints = {k: np.round(v * 10).astype(np.int32) if isinstance(v, np.ndarray) else v
                for k, v in CALLS[fn].items()}
-    for kwargs in (as_lists, as_ints):
+    # (refine_corners compiles once per dtype: its integer images are refine's own tests')
+    for kwargs in (as_lists,) if fn == "refine_corners" else (as_lists, as_ints):
         out = getattr(pj, fn)(**kwargs)
         leaves = [np.asarray(a, np.float64) for a in jax.tree.leaves(out)
                   if not isinstance(a, (bool, int))]
