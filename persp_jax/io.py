@@ -15,30 +15,41 @@ the file's extension.
 
 Writing is atomic: the data go to a temporary file in the target's own directory, which is
 renamed over the target (`os.replace`) only once it is complete, so an interrupted or failed
-run never leaves a partial output file behind.
+run never leaves a partial output file behind. The temporary files being written are listed,
+so that a process ending on a signal can remove them (`remove_temporaries`).
+
+Pillow, like scikit-image and tqdm, is a dependency of the command line alone (the `cli`
+extra): it is imported when an image is first read or written, and its absence is reported in
+one line (`require`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float
-from PIL import Image, UnidentifiedImageError
 
 __all__ = [
     "InputError",
     "atomic_path",
     "check_writable_image_path",
+    "image_size",
     "read_image",
+    "raise_or_defer",
+    "remove_temporaries",
+    "require",
     "to_grey",
     "to_uint8",
     "write_image",
     "write_text",
+    "writing_lock",
 ]
 
 # Pillow modes kept as they are; everything else is converted (see the module docstring).
@@ -54,12 +65,37 @@ class InputError(ValueError):
     """A problem with what the user gave (a file, a number, a shape): reported in one line."""
 
 
-def read_image(path: str | os.PathLike) -> Float[np.ndarray, "H W *C"]:
-    """Read an image file as float32 in `[0, 1]`: `(H, W)` grey, `(H, W, 3)` RGB, `(H, W, 4)` RGBA.
+def require(module: str):
+    """Import `module`, a dependency of the command line, or say in one line how to install it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError:
+        top = module.split(".")[0]
+        raise InputError(f"the command line needs {top}, which is not installed: "
+                         'pip install "persp_jax[cli]"') from None
 
-    Raises `InputError` naming the file if it is missing, not a file, or not an image Pillow
-    can decode.
-    """
+
+def _pillow():
+    image = require("PIL.Image")
+    # The caller bounds the size from memory (`read_image`'s `check_size`), in place of
+    # Pillow's own bound, which warns from 89 Mpx on and fails from 179 Mpx.
+    image.MAX_IMAGE_PIXELS = None
+    return image
+
+
+def _channels(im) -> int:
+    mode = im.mode if im.mode in _GREY_MODES | _KEPT_MODES else _converted_mode(im)
+    return 1 if mode in _GREY_MODES else len(mode)
+
+
+def _converted_mode(im) -> str:
+    has_alpha = im.mode in ("LA", "PA", "La", "RGBa") or "transparency" in im.info
+    return "RGBA" if has_alpha else "RGB"
+
+
+@contextlib.contextmanager
+def _open(path: str | os.PathLike):
+    Image = _pillow()
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
@@ -67,16 +103,38 @@ def read_image(path: str | os.PathLike) -> Float[np.ndarray, "H W *C"]:
         raise InputError(f"{path}: not a file")
     try:
         with Image.open(path) as im:
-            im.load()
-            return _to_array(im)
-    except UnidentifiedImageError:
+            yield im
+    except Image.UnidentifiedImageError:
         raise InputError(f"{path}: not an image file Pillow can read") from None
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as e:
-        # truncated or corrupt data, permission denied, absurdly large images
+    except (OSError, SyntaxError, ValueError) as e:
+        # truncated or corrupt data, permission denied
         raise InputError(f"{path}: cannot read image ({e})") from None
 
 
-def _to_array(im: Image.Image) -> np.ndarray:
+def image_size(path: str | os.PathLike) -> tuple[int, int, int]:
+    """`(height, width, channels)` of an image file as `read_image` would return it, from its
+    header alone. Raises `InputError` as `read_image` does."""
+    with _open(path) as im:
+        return im.height, im.width, _channels(im)
+
+
+def read_image(path: str | os.PathLike,
+               check_size: Callable[[int, int, str], None] | None = None
+               ) -> Float[np.ndarray, "H W *C"]:
+    """Read an image file as float32 in `[0, 1]`: `(H, W)` grey, `(H, W, 3)` RGB, `(H, W, 4)` RGBA.
+
+    `check_size(pixels, channels, path)`, if given, is called with the image's size (from its
+    header, before the pixels are decoded) and raises `InputError` to refuse it. Raises
+    `InputError` naming the file if it is missing, not a file, or not an image Pillow can decode.
+    """
+    with _open(path) as im:
+        if check_size is not None:
+            check_size(im.width * im.height, _channels(im), str(path))
+        im.load()
+        return _to_array(im)
+
+
+def _to_array(im) -> np.ndarray:
     if im.mode in _GREY_MODES:
         a = np.asarray(im)
         if a.dtype == np.bool_:
@@ -86,8 +144,7 @@ def _to_array(im: Image.Image) -> np.ndarray:
         scale = 255.0 if a.dtype == np.uint8 else 65535.0
         return np.clip(a.astype(np.float32) / scale, 0.0, 1.0)
     if im.mode not in _KEPT_MODES:
-        has_alpha = im.mode in ("LA", "PA", "La", "RGBa") or "transparency" in im.info
-        im = im.convert("RGBA" if has_alpha else "RGB")
+        im = im.convert(_converted_mode(im))
     return np.asarray(im, dtype=np.float32) / 255.0
 
 
@@ -107,6 +164,7 @@ def to_uint8(image) -> np.ndarray:
 
 
 def _format_for(path: Path) -> str:
+    Image = _pillow()
     fmt = Image.registered_extensions().get(path.suffix.lower())
     if fmt is None or fmt not in Image.SAVE:
         raise InputError(
@@ -129,19 +187,73 @@ def check_writable_image_path(path: str | os.PathLike) -> Path:
     return path
 
 
+# The temporary files being written, and a lock held while one is created or renamed into place
+# (so that `remove_temporaries`, from another thread, sees each file either listed or gone).
+_temporaries: set[Path] = set()
+_lock = threading.RLock()
+
+
+# A signal's exception, held back while the lock is held by this thread (`raise_or_defer`).
+_deferred: list[type[BaseException]] = []
+_depth = 0
+
+
+def writing_lock() -> threading.RLock:
+    """The lock `atomic_path` holds while it creates or renames a temporary file."""
+    return _lock
+
+
+def raise_or_defer(exception: type[BaseException]) -> None:
+    """For a signal handler: raise `exception`, or, while `atomic_path` creates or renames a
+    file (when raising would lose track of it), raise it once that is done."""
+    if _depth:
+        _deferred.append(exception)
+        return
+    raise exception
+
+
+@contextlib.contextmanager
+def _critical() -> Iterator[None]:
+    global _depth
+    with _lock:
+        _depth += 1
+        try:
+            yield
+        finally:
+            _depth -= 1
+    if _deferred and not _depth:
+        raise _deferred.pop()
+
+
+def remove_temporaries() -> None:
+    """Remove the temporary files being written (for a process about to end on a signal)."""
+    with _lock:
+        for tmp in list(_temporaries):
+            tmp.unlink(missing_ok=True)
+        _temporaries.clear()
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path next to `path`; on success rename it to `path`, else delete it."""
     path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give outputs the usual mode
+    tmp = None
     try:
+        with _critical():
+            fd, name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            tmp = Path(name)
+            _temporaries.add(tmp)
+            os.close(fd)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600 files; give outputs the usual mode
         yield tmp
-        os.replace(tmp, path)
+        with _critical():
+            os.replace(tmp, path)
+            _temporaries.discard(tmp)
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            with _critical():
+                tmp.unlink(missing_ok=True)
+                _temporaries.discard(tmp)
 
 
 def write_image(path: str | os.PathLike, image) -> Path:
@@ -152,7 +264,7 @@ def write_image(path: str | os.PathLike, image) -> Path:
     """
     path = Path(path)
     fmt = _format_for(path)
-    im = Image.fromarray(to_uint8(image))
+    im = _pillow().fromarray(to_uint8(image))
     if fmt == "JPEG" and im.mode == "RGBA":
         im = im.convert("RGB")
     try:
