@@ -10,8 +10,11 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import jax
@@ -25,6 +28,12 @@ from persp_jax import io as pio
 
 TRUTH = "58,32 322,20 340,168 46,150"  # the demo's quad on the page (TL, TR, BR, BL)
 TEMPLATE_SHAPE = (96, 192)
+
+
+@pytest.fixture(autouse=True)
+def _no_persistent_cache(monkeypatch):
+    """The in-process runs must not turn on the persistent cache for the whole test session."""
+    monkeypatch.setenv("PERSP_JAX_NO_CACHE", "1")
 
 
 def _run(capsys, *argv):
@@ -97,7 +106,7 @@ def test_parse_corners():
 
 @pytest.mark.parametrize("text", ["", "1,2 3,4 5,6", "1,2 3,4 5,6 7,8 9,10", "1,2 3,4 5,6 7",
                                   "1,2 3,4 5,6 7,8,9", "1,2 3,4 5,6 a,b", "1,2 3,4 5,6 nan,1",
-                                  "1,2 3,4 5,6 inf,1"])
+                                  "1,2 3,4 5,6 inf,1", "1e39,1 2,2 3,3 4,4", "2e7,0 1,0 1,1 0,1"])
 def test_parse_corners_malformed(text):
     with pytest.raises(cli.argparse.ArgumentTypeError):
         cli.parse_corners(text)
@@ -108,8 +117,7 @@ def test_parse_size():
     assert cli.parse_size("2X3") == (2, 3)
 
 
-@pytest.mark.parametrize("text", ["640", "640x", "x480", "1.5x3", "axb", "0x5", "5x1", "-4x4",
-                                  "100000x100000"])
+@pytest.mark.parametrize("text", ["640", "640x", "x480", "1.5x3", "axb", "0x5", "5x1", "-4x4"])
 def test_parse_size_bad(text):
     with pytest.raises(cli.argparse.ArgumentTypeError):
         cli.parse_size(text)
@@ -220,6 +228,15 @@ CORNERS = "20,10 100,15 110,100 10,90"
                  id="huge-inferred-size"),
     pytest.param(["inputs/page.png", "--corners", CORNERS, "--mode", "lanczos"], id="bad-mode"),
     pytest.param(["inputs/page.png"], id="no-corners"),
+    pytest.param(["inputs/page.png", "--corners", "1e39,1 2,2 3,3 4,4"], id="overflowing-corner"),
+    pytest.param(["inputs/page.png", "--corners", "400,10 500,10 500,90 400,90"],
+                 id="quad-outside-image"),
+    pytest.param(["inputs/page.png", "--corners", CORNERS, "--size", "20000x20000"],
+                 id="output-over-memory-limit"),
+    pytest.param(["inputs/page.png", "--corners", CORNERS, "--max-memory", "100K"],
+                 id="input-over-memory-limit"),
+    pytest.param(["inputs/page.png", "--corners", CORNERS, "--max-memory", "lots"],
+                 id="bad-memory-limit"),
 ])
 def test_rectify_bad_input(capsys, workdir, monkeypatch, argv):
     monkeypatch.chdir(workdir)
@@ -227,7 +244,7 @@ def test_rectify_bad_input(capsys, workdir, monkeypatch, argv):
     _assert_bad_input(code, err, workdir)
 
 
-@pytest.mark.parametrize("out", ["out.xyz", "no/such/dir/out.png", "inputs"])
+@pytest.mark.parametrize("out", ["out.xyz", "no/such/dir/out.png", "inputs", "inputs/page.png"])
 def test_rectify_bad_output(capsys, workdir, monkeypatch, out):
     monkeypatch.chdir(workdir)
     code, _, err = _run(capsys, "rectify", "inputs/page.png", "--corners", CORNERS, "-o", out)
@@ -368,3 +385,168 @@ def test_readme_set_up_commands():
     assert "\npip install -e . && persp-jax demo\n" in readme
     assert ('\npip install torch==2.13.0 && pip install -e ".[test]" && python -m pytest -q\n'
             in readme)
+
+
+# ---------------------------------------------------------------------------------------------
+# What the command line never loses: inputs, earlier outputs, valid JSON, one line
+# ---------------------------------------------------------------------------------------------
+
+
+def test_output_names_are_unique():
+    names = cli.output_names(["a.png", "sub/a.png", "a_0.png", "b.jpg", "x/b.png", "c.png"])
+    assert names == ["a_1", "a_2", "a_0", "b_0", "b_1", "c"]
+    assert len(set(cli.output_names(["a.png", "a.jpg", "a_0.png", "a_1.png", "a_2.png"]))) == 5
+
+
+def test_align_never_overwrites_an_input(capsys, workdir, monkeypatch, files):
+    monkeypatch.chdir(workdir)
+    shutil.copy(files["page"], workdir / "inputs_copy_rectified.png")
+    (workdir / "inputs").unlink()  # listdir below: only what the run wrote
+    before = sorted(os.listdir(workdir))
+    code, _, err = _run(capsys, "align", files["template"], "inputs_copy_rectified.png",
+                        "inputs_copy.png", "--corners", START, "-o", ".", *LEVELS)
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "overwrite" in err, err
+    assert sorted(os.listdir(workdir)) == before
+
+
+def test_all_bad_align_says_one_line(capsys, workdir, monkeypatch):
+    monkeypatch.chdir(workdir)
+    code, _, err = _run(capsys, "align", "inputs/template.png", "inputs/corrupt.png",
+                        "inputs/missing.png", "inputs", "--corners", START, "-o", "results")
+    _assert_bad_input(code, err, workdir)
+    assert "none of the 3 images" in err
+
+
+def test_json_is_strict():
+    text = cli._json({"a": float("nan"), "b": [1.0, float("inf")], "c": "x"})
+    assert json.loads(text, parse_constant=pytest.fail) == {"a": None, "b": [1.0, None], "c": "x"}
+
+
+@pytest.mark.parametrize("argv", [["--sigma", "1e300"], ["--sigma", "nan"], ["--sigma", "-1"],
+                                  ["--seed", "-1"], ["--seed", "x"]])
+def test_demo_bad_options(capsys, tmp_path, argv):
+    (tmp_path / "inputs").mkdir()
+    code, _, err = _run(capsys, "demo", "-o", tmp_path / "demo", *argv)
+    _assert_bad_input(code, err, tmp_path)
+
+
+def test_cli_defaults_are_the_library_defaults(capsys):
+    """Options the user does not give are left to `refine_corners`; its help says which."""
+    import inspect
+
+    from persp_jax import refine_corners
+
+    defaults = inspect.signature(refine_corners).parameters
+    _, out, _ = _run(capsys, "align", "--help")
+    text = " ".join(out.split())
+    assert f"(default: {defaults['max_steps'].default})" in text
+    assert f"(default: {defaults['loss'].default})" in text
+    args = cli.build_parser("align").parse_args(["align", "t.png", "i.png", "--corners", CORNERS])
+    assert args.max_steps is None and args.loss is None  # not passed to the library
+
+
+def test_overlay_shows_the_truth_and_keeps_the_legend_off_the_photo():
+    photo = np.full((100, 200), 0.5, np.float32)
+    quad = np.array([[20, 20], [180, 20], [180, 80], [20, 80]], float)
+    overlay = cli.draw_overlay(photo, [("truth", quad, cli._TRUTH), ("refined", quad, cli._AFTER)],
+                               wide=frozenset({"truth"}))
+    scale = 4  # 768 / 200, rounded up
+    assert overlay.shape[1] == 200 * scale and overlay.shape[0] > 100 * scale
+    picture, band = overlay[: 100 * scale], overlay[100 * scale:]
+    # the truth shows beside the refined quad drawn on top of it
+    assert np.all(picture == cli._TRUTH, axis=-1).any()
+    assert np.all(picture == cli._AFTER, axis=-1).any()
+    # the legend is in the band below the photograph; the photograph's corner is untouched
+    assert np.all(band == cli._TRUTH, axis=-1).any() and np.all(band == cli._AFTER, axis=-1).any()
+    np.testing.assert_array_equal(picture[:15 * scale, :15 * scale], 128)
+
+
+# ---------------------------------------------------------------------------------------------
+# The process: start-up without JAX, signals, the compilation cache
+# ---------------------------------------------------------------------------------------------
+
+# `python -c` this, then the arguments: exactly what the `persp-jax` script runs
+ENTRY = "import sys; from persp_jax.cli import main; sys.exit(main())"
+
+
+def _start(*argv, env=None, **kwargs):
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PERSP_JAX_NO_CACHE": "1", **(env or {})}
+    return subprocess.Popen([sys.executable, "-c", ENTRY, *map(str, argv)], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
+
+
+def _wait_for(predicate, proc, what, timeout=120.0):
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        assert proc.poll() is None, f"the run ended ({proc.returncode}) before {what}"
+        assert time.monotonic() < deadline, f"no {what} after {timeout} s"
+        time.sleep(0.002)
+
+
+def _assert_signal_exit(proc, code, word):
+    """The exit status, and one line on stderr (besides a compile notice, if the run got so far)."""
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == code, (proc.returncode, err)
+    lines = [line for line in err.strip().splitlines() if "compiling" not in line]
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert lines[-1].startswith(f"persp-jax: {word}"), err
+
+
+def test_version_and_help_do_not_import_jax():
+    script = ("import sys; from persp_jax import cli; code = cli.main({argv}); "
+              "print('loaded:', sorted(m for m in ('jax', 'PIL', 'skimage', 'tqdm') if m in sys.modules))")
+    for argv in (["--version"], ["--help"]):
+        run = subprocess.run([sys.executable, "-c", script.format(argv=argv)],
+                             capture_output=True, text=True, timeout=60)
+        assert run.returncode == 0, run.stderr
+        assert run.stdout.strip().splitlines()[-1] == "loaded: []", run.stdout
+
+
+def test_sigint_while_importing_jax(workdir, files):
+    proc = _start("rectify", files["page"], "--corners", CORNERS, "-o", workdir / "out.png")
+
+    def importing_jax():
+        with open(f"/proc/{proc.pid}/maps") as f:
+            return "jaxlib" in f.read()
+
+    _wait_for(importing_jax, proc, "import of JAX")
+    proc.send_signal(signal.SIGINT)
+    _assert_signal_exit(proc, 130, "interrupted (SIGINT)")
+    assert sorted(os.listdir(workdir)) == ["inputs"]
+
+
+def test_sigint_while_compiling(tmp_path):
+    proc = _start("demo", "-o", tmp_path / "demo")
+    errors = []
+    threading.Thread(target=lambda: errors.extend(iter(proc.stderr.readline, "")),
+                     daemon=True).start()
+    _wait_for(lambda: any("compiling" in e for e in errors), proc, "compile notice")
+    proc.send_signal(signal.SIGINT)
+    proc.wait(timeout=60)
+    assert proc.returncode == 130
+    assert "Traceback" not in "".join(errors) and len(errors) == 2, errors
+    assert errors[-1].startswith("persp-jax: interrupted (SIGINT)")
+    assert not (tmp_path / "demo").exists()
+
+
+def test_sigterm_while_writing_leaves_no_file(workdir, files):
+    out = workdir / "big.png"
+    proc = _start("rectify", files["page"], "--corners", CORNERS, "--size", "4000x4000",
+                  "-o", out)
+    _wait_for(lambda: any(n.endswith(".tmp") for n in os.listdir(workdir)), proc,
+              "temporary file")
+    proc.send_signal(signal.SIGTERM)
+    _assert_signal_exit(proc, 143, "terminated (SIGTERM)")
+    assert sorted(os.listdir(workdir)) == ["inputs"]
+
+
+def test_compilation_cache_keeps_the_warp(workdir, files, tmp_path):
+    cache = tmp_path / "cache"
+    argv = ("rectify", files["page"], "--corners", CORNERS, "-o", workdir / "out.png")
+    proc = _start(*argv, env={"PERSP_JAX_NO_CACHE": "", "PERSP_JAX_CACHE_DIR": str(cache)})
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert any("rectify" in name for name in os.listdir(cache)), os.listdir(cache)
+    proc = _start(*argv, "--no-cache", env={"PERSP_JAX_CACHE_DIR": str(tmp_path / "none")})
+    assert proc.communicate(timeout=120) and proc.returncode == 0
+    assert not (tmp_path / "none").exists()
