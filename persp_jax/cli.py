@@ -70,8 +70,9 @@ _MAX_SIGMA = 100.0
 # the output's sampling coordinates, taps and weights, the output and its 8-bit conversion.
 _BYTES_PER_INPUT_VALUE = 9
 _BYTES_PER_OUTPUT_VALUE = 16
-# align, per pixel of each image on top of that: its luminance, the pyramid and the overlay.
-_BYTES_PER_ALIGNED_PIXEL = 24
+# align, per pixel of each image on top of that: its luminance, the pyramid and the overlay
+# (a 17 Mpx grey image: 17.5 bytes per pixel in all).
+_BYTES_PER_ALIGNED_PIXEL = 9
 DEFAULT_MAX_MEMORY = 4 << 30
 
 

@@ -494,7 +494,8 @@ def _assert_signal_exit(proc, code, word):
 
 def test_version_and_help_do_not_import_jax():
     script = ("import sys; from persp_jax import cli; code = cli.main({argv}); "
-              "print('loaded:', sorted(m for m in ('jax', 'PIL', 'skimage', 'tqdm') if m in sys.modules))")
+              "print('loaded:', sorted(m for m in ('jax', 'PIL', 'skimage', 'tqdm') "
+              "if m in sys.modules))")
     for argv in (["--version"], ["--help"]):
         run = subprocess.run([sys.executable, "-c", script.format(argv=argv)],
                              capture_output=True, text=True, timeout=60)
