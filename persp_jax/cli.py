@@ -43,6 +43,7 @@ import argparse
 import contextlib
 import functools
 import json
+import logging
 import math
 import os
 import signal
@@ -327,19 +328,46 @@ def _json(value) -> str:
     return json.dumps(clean(value), indent=2, allow_nan=False)
 
 
+class _CacheMisses(logging.Handler):
+    """Says `message` once, at JAX's first persistent-cache miss (a compilation starting)."""
+
+    def __init__(self, message: str):
+        super().__init__(logging.DEBUG)
+        self.message = message
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if self.message and record.getMessage().startswith("PERSISTENT COMPILATION CACHE MISS"):
+            _say(self.message)
+            self.message = ""
+
+
 @contextlib.contextmanager
-def _announce_if_slow(message: str, first: bool, after_s: float = 0.5):
-    """Say `message` on stderr if the block runs longer than `after_s` (a compilation: a
-    program loaded from the persistent cache starts well before)."""
-    timer = threading.Timer(after_s, _say, (message,)) if first else None
-    if timer is not None:
-        timer.daemon = True
-        timer.start()
+def _announce_compiling(message: str, first: bool, after_s: float = 0.5):
+    """Say `message` on stderr when the block compiles: with the persistent cache, when JAX
+    misses it; without, when the first call of the block in this process runs over `after_s`."""
+    import jax
+
+    if not first:
+        yield
+        return
+    if jax.config.jax_compilation_cache_dir:
+        logger = logging.getLogger("jax._src.compiler")
+        handler, level = _CacheMisses(message), logger.level
+        logger.addHandler(handler)
+        logger.setLevel(logging.DEBUG)  # the misses are logged at DEBUG
+        try:
+            yield
+        finally:
+            logger.removeHandler(handler)
+            logger.setLevel(level)
+        return
+    timer = threading.Timer(after_s, _say, (message,))
+    timer.daemon = True
+    timer.start()
     try:
         yield
     finally:
-        if timer is not None:
-            timer.cancel()
+        timer.cancel()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -536,7 +564,7 @@ def cmd_rectify(args) -> int:
                   _image_bytes(width * height, channels, _BYTES_PER_INPUT_VALUE)
                   + _image_bytes(out_w * out_h, channels, _BYTES_PER_OUTPUT_VALUE))
     image = read_image(args.image)
-    with _announce_if_slow(f"compiling the warp for a {out_w}x{out_h} output (first run for "
+    with _announce_compiling(f"compiling the warp for a {out_w}x{out_h} output (first run for "
                            "this size; later ones use the cache)", _first("rectify")):
         rectified = _rectify(image, args.corners, out_h, out_w, mode=args.mode,
                              padding=args.padding)
@@ -584,7 +612,7 @@ def cmd_align(args) -> int:
             for skipped_path, error in skipped:
                 bar.write(f"{PROG}: skipped {skipped_path}: {error}", file=sys.stderr)
             skipped.clear()
-        with _announce_if_slow(f"compiling the refinement for a {w}x{h} template in a "
+        with _announce_compiling(f"compiling the refinement for a {w}x{h} template in a "
                                f"{image.shape[1]}x{image.shape[0]} image (first run for these "
                                "sizes; later ones use the cache)", _first(f"align {image.shape}")):
             result = _refine(template, to_grey(image), args.corners, **options)
@@ -660,7 +688,7 @@ def cmd_demo(args) -> int:
     start = (truth + rng.normal(0.0, args.sigma, truth.shape)).astype(np.float32)
 
     tick = time.perf_counter()
-    with _announce_if_slow("compiling the refinement (first run; later ones use the cache)",
+    with _announce_compiling("compiling the refinement (first run; later ones use the cache)",
                            True):
         result = _refine(template, page, start, **options)
         refined = np.asarray(result.corners)  # waits for the result
