@@ -16,8 +16,8 @@ own colour. Output images are 8-bit, in the format their extension names.
 
 Exit status:
 - 0 on success;
-- 1 when `align` could not read some images (each is reported on stderr and skipped, the
-  others' results are written) or a refinement did not converge, or when the demo's refined
+- 1 when `align` could not read or align some images (each is reported on stderr and skipped,
+  the others' results are written) or a refinement did not converge, or when the demo's refined
   corners are not within 1 px of the truth;
 - 2 for bad input (a missing or unreadable file, malformed corners, a degenerate or non-convex
   quad, a `rectify` quad wholly outside its image, an output that would overwrite an input, a
@@ -92,6 +92,11 @@ _SIGNAL_WORDS = {signal.SIGINT: "interrupted", signal.SIGTERM: "terminated"}
 # and who reports it: the main thread or the watcher, never both.
 _received: int | None = None
 _exiting = threading.Lock()
+_SIGNAL_EXCEPTION = {signal.SIGINT: KeyboardInterrupt, signal.SIGTERM: Terminated}
+# While JAX is imported, a signal raises nothing: an exception in the middle of the import of
+# its compiled extension can crash the interpreter as it unwinds (SIGSEGV seen). The watcher
+# ends the process instead, or the import's end raises it (`_import_library`).
+_importing = False
 # How long a signal waits for the main thread to unwind before the process exits without it
 # (it is then inside a long call into XLA, such as a compilation, or the exception was
 # swallowed by code that ignores exceptions, such as a finaliser).
@@ -119,20 +124,31 @@ def _process_signals():
         _received = signum
         for s in _SIGNAL_EXIT:  # once: a second signal must not interrupt the unwinding
             signal.signal(s, signal.SIG_IGN)
-        io.raise_or_defer(KeyboardInterrupt if signum == signal.SIGINT else Terminated)
+        if not _importing:
+            io.raise_or_defer(_SIGNAL_EXCEPTION[signum])
 
     read_fd, write_fd = os.pipe()
     os.set_blocking(write_fd, False)
 
     def watch():
-        signum = os.read(read_fd, 1)[0]
+        signum = None
+        while signum not in _SIGNAL_EXIT:  # the fd also hears signals others handle
+            signum = os.read(read_fd, 1)[0]
         time.sleep(_SIGNAL_GRACE_S)
         _exiting.acquire()  # the main thread is not saying it too
         with io.writing_lock():  # not while a file is being renamed into place
             io.remove_temporaries()
             os.write(2, (_received_line(signum) + "\n").encode())
-            os._exit(_SIGNAL_EXIT.get(signum, 128 + signum))
+            os._exit(_SIGNAL_EXIT[signum])
 
+    def unraisable(info):
+        # The signal's exception raised in code whose exceptions Python ignores (a finaliser,
+        # a garbage-collection callback): it would print its traceback and be lost. The signal
+        # is recorded, and the watcher ends the process.
+        if not issubclass(info.exc_type, (KeyboardInterrupt, Terminated)):
+            sys.__unraisablehook__(info)
+
+    sys.unraisablehook = unraisable
     for s in _SIGNAL_EXIT:
         signal.signal(s, handler)
     signal.set_wakeup_fd(write_fd, warn_on_full_buffer=False)
@@ -578,7 +594,6 @@ def cmd_align(args) -> int:
 
     from .io import read_image, to_grey, write_image
 
-    tqdm = require("tqdm").tqdm
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: exists and is not a directory")
@@ -593,30 +608,32 @@ def cmd_align(args) -> int:
                "levels": args.levels}
 
     records, skipped, unconverged = [], [], 0
-    # The bar only on a terminal, and only once an image has been read: an all-bad run says
-    # one line.
+    # The bar only on a terminal, and only once an image has been aligned: a run where none
+    # can be says one line. The library's own checks refuse an image (too small) or the
+    # template (too small for its pyramid levels): then every image is refused.
     bar = None
     for k, (path, name) in enumerate(zip(args.images, names, strict=True)):
         try:
             image = read_image(path, limit)
+            with _announce_compiling(
+                    f"compiling the refinement for a {w}x{h} template in a {image.shape[1]}x"
+                    f"{image.shape[0]} image (first run for these sizes; later ones use the "
+                    "cache)", _first(f"align {image.shape[:2]}")):
+                result = _refine(template, to_grey(image), args.corners, **options)
+                refined = np.asarray(result.corners, np.float64)
         except InputError as e:
             if len(args.images) == 1:
                 raise
             skipped.append((path, str(e)))
-            records.append({"image": path, "status": "unreadable", "error": str(e)})
+            records.append({"image": path, "status": "skipped", "error": str(e)})
             continue
         if bar is None and not args.no_progress and len(args.images) > 1 and sys.stderr.isatty():
-            bar = tqdm(total=len(args.images), initial=k, desc="align", unit="image",
-                       file=sys.stderr)
+            bar = require("tqdm").tqdm(total=len(args.images), initial=k, desc="align",
+                                       unit="image", file=sys.stderr)
         if bar is not None:
             for skipped_path, error in skipped:
                 bar.write(f"{PROG}: skipped {skipped_path}: {error}", file=sys.stderr)
             skipped.clear()
-        with _announce_compiling(f"compiling the refinement for a {w}x{h} template in a "
-                               f"{image.shape[1]}x{image.shape[0]} image (first run for these "
-                               "sizes; later ones use the cache)", _first(f"align {image.shape}")):
-            result = _refine(template, to_grey(image), args.corners, **options)
-            refined = np.asarray(result.corners, np.float64)
         # the library's verdict: when it did not succeed, `corners` are the start
         success = bool(result.success)
         unconverged += not success
@@ -653,12 +670,12 @@ def cmd_align(args) -> int:
     if len(skipped) == len(args.images):
         path, error = skipped[0]
         more = f" (and {len(skipped) - 1} more)" if len(skipped) > 1 else ""
-        raise InputError(f"none of the {len(skipped)} images could be read: {error}{more}")
+        raise InputError(f"none of the {len(skipped)} images could be aligned: {error}{more}")
     for path, error in skipped:  # without a bar, reported at the end
         _say(f"skipped {path}: {error}")
     if args.json:
         print(_json(records))
-    failed = sum(1 for r in records if r["status"] == "unreadable")
+    failed = sum(1 for r in records if r["status"] == "skipped")
     return 1 if failed or unconverged else 0
 
 
@@ -667,13 +684,13 @@ def cmd_demo(args) -> int:
 
     from .io import write_image, write_text
 
-    data = require("skimage.data")
     outdir = Path(args.output)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: exists and is not a directory")
     h, w = 96, 192
     print(f"persp-jax demo: refine a {w}x{h} template cut from skimage.data.page(), "
           f"start perturbed by sigma = {args.sigma:g} px", flush=True)
+    data = require("skimage.data")
     import jax
 
     # A photographed page (scikit-image's `page`), a known quad on it, and the template that quad
@@ -859,8 +876,23 @@ def _command(argv: list[str]) -> str | None:
     return next((a for a in argv if not a.startswith("-")), None)
 
 
-def _run(argv: list[str]) -> int:
-    args = build_parser(_command(argv)).parse_args(argv)
+def _import_library() -> None:
+    """Import JAX and the modules the commands use, with signals held (see `_importing`)."""
+    global _importing
+    _importing = True
+    try:
+        from . import refine, warp  # noqa: F401
+    finally:
+        _importing = False
+    if _received is not None:
+        raise _SIGNAL_EXCEPTION[_received]
+
+
+def _run(argv: list[str], process: bool) -> int:
+    command = _command(argv)
+    if process and command in ("rectify", "align", "demo"):
+        _import_library()
+    args = build_parser(command).parse_args(argv)
     _set_up_jax(args)
     return args.run(args)
 
@@ -876,7 +908,7 @@ def main(argv: list[str] | None = None) -> int:
     signum = None
     try:
         with _process_signals() if process else contextlib.nullcontext():
-            code = _run(argv)
+            code = _run(argv, process)
     except InputError as e:
         _say(f"error: {e}")
         code = 2

@@ -315,6 +315,8 @@ def test_align_text_output(capsys, workdir, files):
     pytest.param(["inputs/template.png", "inputs/page.png", "--corners", START, "--levels", "6"],
                  id="too-many-levels"),
     pytest.param(["inputs/tiny.png", "inputs/page.png", "--corners", START], id="tiny-template"),
+    pytest.param(["inputs/tiny.png", "inputs/page.png", "inputs/page_dim.png", "--corners", START],
+                 id="tiny-template-many-images"),
     pytest.param(["inputs/page.png", "inputs/page.png", "--corners", START, "--max-steps", "0"],
                  id="bad-max-steps"),
 ])
@@ -414,7 +416,7 @@ def test_all_bad_align_says_one_line(capsys, workdir, monkeypatch):
     code, _, err = _run(capsys, "align", "inputs/template.png", "inputs/corrupt.png",
                         "inputs/missing.png", "inputs", "--corners", START, "-o", "results")
     _assert_bad_input(code, err, workdir)
-    assert "none of the 3 images" in err
+    assert "none of the 3 images could be aligned" in err
 
 
 def test_json_is_strict():
