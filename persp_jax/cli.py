@@ -52,7 +52,7 @@ import threading
 import time
 from pathlib import Path
 
-from .io import InputError, require
+from ._cli_errors import InputError, require
 
 __all__ = ["main"]
 
@@ -117,15 +117,19 @@ def _process_signals():
     signal (through the wake-up fd); if the process still lives after `_SIGNAL_GRACE_S`, the
     watcher removes the temporary files being written and exits the process itself.
     """
-    from . import io
+    def io():  # the module that writes files, if it is imported yet
+        return sys.modules.get(f"{__package__}.io")
 
     def handler(signum, frame):
         global _received
         _received = signum
         for s in _SIGNAL_EXIT:  # once: a second signal must not interrupt the unwinding
             signal.signal(s, signal.SIG_IGN)
-        if not _importing:
-            io.raise_or_defer(_SIGNAL_EXCEPTION[signum])
+        if _importing:
+            return
+        if io() is None:
+            raise _SIGNAL_EXCEPTION[signum]
+        io().raise_or_defer(_SIGNAL_EXCEPTION[signum])
 
     read_fd, write_fd = os.pipe()
     os.set_blocking(write_fd, False)
@@ -136,8 +140,9 @@ def _process_signals():
             signum = os.read(read_fd, 1)[0]
         time.sleep(_SIGNAL_GRACE_S)
         _exiting.acquire()  # the main thread is not saying it too
-        with io.writing_lock():  # not while a file is being renamed into place
-            io.remove_temporaries()
+        with io().writing_lock() if io() else contextlib.nullcontext():
+            if io():  # not while a file is being renamed into place
+                io().remove_temporaries()
             os.write(2, (_received_line(signum) + "\n").encode())
             os._exit(_SIGNAL_EXIT[signum])
 
@@ -877,11 +882,11 @@ def _command(argv: list[str]) -> str | None:
 
 
 def _import_library() -> None:
-    """Import JAX and the modules the commands use, with signals held (see `_importing`)."""
+    """Import NumPy, JAX and the modules the commands use, with signals held (`_importing`)."""
     global _importing
     _importing = True
     try:
-        from . import refine, warp  # noqa: F401
+        from . import io, refine, warp  # noqa: F401
     finally:
         _importing = False
     if _received is not None:

@@ -26,7 +26,6 @@ one line (`require`).
 from __future__ import annotations
 
 import contextlib
-import importlib
 import os
 import tempfile
 import threading
@@ -35,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 from jaxtyping import Float
+
+from ._cli_errors import InputError, require
 
 __all__ = [
     "InputError",
@@ -59,20 +60,6 @@ _KEPT_MODES = {"RGB", "RGBA"}
 _UMASK = os.umask(0o022)
 os.umask(_UMASK)
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)
-
-
-class InputError(ValueError):
-    """A problem with what the user gave (a file, a number, a shape): reported in one line."""
-
-
-def require(module: str):
-    """Import `module`, a dependency of the command line, or say in one line how to install it."""
-    try:
-        return importlib.import_module(module)
-    except ImportError:
-        top = module.split(".")[0]
-        raise InputError(f"the command line needs {top}, which is not installed: "
-                         'pip install "persp_jax[cli]"') from None
 
 
 def _pillow():

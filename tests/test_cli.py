@@ -496,7 +496,7 @@ def _assert_signal_exit(proc, code, word):
 
 def test_version_and_help_do_not_import_jax():
     script = ("import sys; from persp_jax import cli; code = cli.main({argv}); "
-              "print('loaded:', sorted(m for m in ('jax', 'PIL', 'skimage', 'tqdm') "
+              "print('loaded:', sorted(m for m in ('jax', 'numpy', 'PIL', 'skimage', 'tqdm') "
               "if m in sys.modules))")
     for argv in (["--version"], ["--help"]):
         run = subprocess.run([sys.executable, "-c", script.format(argv=argv)],
@@ -553,3 +553,15 @@ def test_compilation_cache_keeps_the_warp(workdir, files, tmp_path):
     proc = _start(*argv, "--no-cache", env={"PERSP_JAX_CACHE_DIR": str(tmp_path / "none")})
     assert proc.communicate(timeout=120) and proc.returncode == 0
     assert not (tmp_path / "none").exists()
+
+
+def test_package_names_are_imported_on_first_use():
+    """`import persp_jax` imports no submodule (nor JAX); each public name loads on first use."""
+    script = ("import sys, persp_jax as pj; print('jax' in sys.modules); "
+              "assert set(pj.__all__) == set(pj._LAZY), set(pj.__all__) ^ set(pj._LAZY); "
+              "assert set(pj.__all__) <= set(dir(pj)); "
+              "print(pj.quad_to_quad.__module__, 'jax' in sys.modules)")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=60)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.split() == ["False", "persp_jax.synthesis", "True"]
