@@ -257,11 +257,11 @@ def _sigma(text: str) -> float:
     return value
 
 
-def _format_bytes(n: float) -> str:
+def _format_bytes(n: int | float) -> str:
     return f"{n / (1 << 30):.1f} GiB" if n >= 1 << 30 else f"{n / (1 << 20):.0f} MiB"
 
 
-def _check_memory(args, what: str, estimate: float) -> None:
+def _check_memory(args, what: str, estimate: int | float) -> None:
     if estimate > args.max_memory:
         raise InputError(
             f"{what} needs about {_format_bytes(estimate)} of memory, over the limit of "
@@ -274,7 +274,7 @@ def _image_bytes(pixels: int, channels: int, per_value: int) -> int:
 
 def _read_limit(args, extra_per_pixel: int = 0):
     """The largest image (in pixels of `channels`) that `args.max_memory` allows, for `io`."""
-    def allowed(pixels: int, channels: int) -> float:
+    def allowed(pixels: int, channels: int) -> int:
         return _image_bytes(pixels, channels, _BYTES_PER_INPUT_VALUE) + extra_per_pixel * pixels
     return lambda pixels, channels, path: _check_memory(
         args, f"{path}: reading an image of {pixels / 1e6:.1f} Mpx", allowed(pixels, channels))
