@@ -550,9 +550,12 @@ def test_compilation_cache_keeps_the_warp(workdir, files, tmp_path):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 0, err
     assert any("rectify" in name for name in os.listdir(cache)), os.listdir(cache)
-    proc = _start(*argv, "--no-cache", env={"PERSP_JAX_CACHE_DIR": str(tmp_path / "none")})
-    assert proc.communicate(timeout=120) and proc.returncode == 0
-    assert not (tmp_path / "none").exists()
+    # --no-cache: a run that compiles only the quad checks (its quad is outside the image)
+    proc = _start("rectify", files["page"], "--corners", "400,10 500,10 500,90 400,90", "-o",
+                  workdir / "out2.png", "--no-cache",
+                  env={"PERSP_JAX_NO_CACHE": "", "PERSP_JAX_CACHE_DIR": str(tmp_path / "none")})
+    assert proc.communicate(timeout=120) and proc.returncode == 2
+    assert not (tmp_path / "none").exists()  # with the cache on, those programs are kept
 
 
 def test_package_names_are_imported_on_first_use():
