@@ -1,0 +1,364 @@
+"""Robust homography estimation from feature matches: a jittable, batched, differentiable RANSAC.
+
+`ransac_homography(src, dst, key)` finds the homography `H` (source -> destination pixels) that
+most matches agree with, ignoring the outliers that feature matchers produce, and returns it with
+its inliers. It is the job of `cv2.findHomography(src, dst, cv2.USAC_MAGSAC)` and kornia's
+`RANSAC`, written so that a whole batch of image pairs runs under one `jax.jit` / `jax.vmap`
+(padded matches are masked by `valid`) and the final estimate is differentiable.
+
+The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC, Chum et al. 2003):
+
+1. **Minimal samples.** Hypotheses come in batches of `batch_size`; each draws 4 of the valid
+   matches uniformly (with replacement; repeats make a degenerate sample, rejected below) and its
+   homography is the closed-form 4-point synthesis `quad_to_quad` (G. A. Sitkarev, «Синтез матриц
+   преобразования перспективы», Syktyvkar State University, Laboratory of Applied Mathematics and
+   Programming; composed as in Heckbert 1989): no linear solve.
+2. **Sample rejection.** A sample is rejected when `quad_to_quad` finds it degenerate (three of
+   its points collinear in either image, including repeated points: the zero matrix) or when it
+   fails the *oriented constraint*: the four triangles of its points must have the same
+   orientation (sign of the signed area) in both images. A plane seen from the front by both
+   cameras keeps every orientation; a sample that flips one belongs to no physical homography
+   (a mirror, or the line at infinity through the sample), so it is never scored.
+3. **Score: MAGSAC++.** Instead of counting matches under a hard threshold, each match's
+   reprojection error `r = |H·src - dst|` is scored by MAGSAC++'s loss, the loss of a residual
+   marginalised over the unknown noise scale `σ ∈ (0, σ_max]`, with `σ_max = threshold` (as in the
+   authors' implementation; a match has weight up to `r = 3.64 σ_max`, 3.64 being the 0.99
+   quantile of the χ distribution with 4 degrees of freedom, as in MAGSAC++ and OpenCV). In
+   `x = r² / (2σ_max²)`, `x_k = 3.64² / 2`, `G(x) = Γ(3/2, x)` (upper incomplete gamma):
+   `loss(x) = γ(5/2, x) + x (G(x) - G(x_k))` for `x ≤ x_k`, constant beyond. The score is the
+   *soft inlier count* `Σ (1 - loss(x_i) / loss(x_k))` over the valid matches: a perfect match
+   counts 1, one beyond `3.64·threshold` counts 0, and between, a match counts by how plausible
+   its error is under every noise level at once. No σ to tune; `threshold` is the scale.
+4. **Local optimisation: σ-consensus++.** The best hypothesis of every batch is refined by
+   iteratively re-weighted least squares: `refine_iterations` weighted DLTs
+   (`homography_from_points`), each weighted by MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)`
+   (1 at `r = 0`, 0 from `r = 3.64·threshold` on) under the previous estimate. A DLT that degenerates
+   keeps the previous estimate. The refined model is scored like the samples and replaces the best
+   so far when its score is higher.
+5. **Stopping rule.** After each batch the adaptive RANSAC bound is updated from the best model's
+   inlier ratio `ε` (matches with `r < threshold` over valid matches): the search stops once
+   `log(1 - confidence) / log(1 - ε⁴)` hypotheses have been drawn, or at `max_hypotheses`
+   (a multiple of `batch_size`). It is a `lax.while_loop` over batches, so a vmapped batch of
+   pairs runs until its slowest pair stops, each pair keeping the result it had when it stopped.
+6. **The final estimate** is recomputed outside the search loop from the best sample's four
+   matches, by the same σ-consensus++ iterations: so it is a differentiable function of the
+   matches (the choice of the sample is piecewise constant; everything after it is smooth), and
+   its gradient, through the soft weights of the final weighted DLT, is finite.
+
+Bad input never raises inside `jit`: NaN/Inf matches are treated as invalid (dropped, with zero
+gradient); fewer than 4 valid matches, all samples degenerate (identical or collinear matches),
+or no model with `min_inliers` inliers (e.g. all outliers) give `success=False` with the zero
+matrix and no inliers. `check_correspondences(src, dst, valid=valid)` raises readable errors for
+the degenerate cases eagerly. Shapes, dtypes and options are checked at trace time.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import Array
+from jaxtyping import ArrayLike, Bool, Float, Int, Shaped
+
+from ._checks import as_points, check_trailing, compute_dtype
+from .dlt import homography_from_points
+from .synthesis import quad_to_quad, transform_points
+from .warp import template_corners
+
+__all__ = ["RansacResult", "ransac_homography"]
+
+# √(χ²₄ quantile at 0.99): the residual at which MAGSAC++ gives a match zero weight, in σ_max;
+# σ_max is `threshold` itself (σ_max = threshold / 3.64 cost 0.3-0.8x in accuracy on 1 px noise).
+_SIGMA_QUANTILE = 3.64
+_X_K = _SIGMA_QUANTILE**2 / 2
+_SIGMA_MAX_PER_THRESHOLD = 1.0
+
+
+class RansacResult(eqx.Module):
+    """What `ransac_homography` returns (a pytree: `jax.vmap` gives every field a batch axis).
+
+    - `homography`: `(3, 3)`, source -> destination pixels, `H[2, 2] = 1`; the zero matrix when
+      `success` is False.
+    - `inliers`: `(N,)` bool, valid matches with reprojection error `|H·src - dst| < threshold`
+      (all False when `success` is False).
+    - `num_inliers`: int, their number.
+    - `score`: the MAGSAC++ soft inlier count of `homography` (between 0 and `num_valid`).
+    - `weights`: `(N,)`, the MAGSAC++ weights (in [0, 1]) of the final weighted DLT.
+    - `num_valid`: int, the valid, finite matches the search used.
+    - `num_hypotheses`: int, minimal samples drawn before the stopping rule fired.
+    - `success`: a non-degenerate, finite model with at least `min_inliers` inliers was found.
+
+    `corners(template_shape)` maps the corners of an `(h, w)` image (`template_corners`) through
+    `homography`: the start for `refine_corners(template, image, result.corners(template.shape[:2]))`.
+    """
+
+    homography: Float[Array, "*batch 3 3"]
+    inliers: Bool[Array, "*batch N"]
+    num_inliers: Int[Array, "*batch"]
+    score: Float[Array, "*batch"]
+    weights: Float[Array, "*batch N"]
+    num_valid: Int[Array, "*batch"]
+    num_hypotheses: Int[Array, "*batch"]
+    success: Bool[Array, "*batch"]
+
+    def corners(self, template_shape: tuple[int, int]) -> Float[Array, "*batch 4 2"]:
+        """`transform_points(homography, template_corners(template_shape))`: `(..., 4, 2)`."""
+        dtype = self.homography.dtype
+        return transform_points(self.homography, template_corners(template_shape, dtype))
+
+
+def _safe_sqrt(x: Array) -> Array:
+    positive = x > 0
+    return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)  # double where
+
+
+@jax.custom_jvp
+def _gamma_terms(x: Array) -> tuple[Array, Array]:
+    """`G(x) = Γ(3/2, x) = √x e^-x + (√π/2) erfc(√x)` and `x^(3/2) e^-x`, for `x ≥ 0`.
+
+    The custom JVP uses the closed-form derivatives, finite at `x = 0` where `√x`'s is not (an
+    exact match, e.g. a sample's own points, has `x = 0`)."""
+    root = _safe_sqrt(x)
+    decay = jnp.exp(-x)
+    return root * decay + (math.sqrt(math.pi) / 2) * jax.lax.erfc(root), x * root * decay
+
+
+@_gamma_terms.defjvp
+def _gamma_terms_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    root = _safe_sqrt(x)
+    decay = jnp.exp(-x)
+    return _gamma_terms(x), (-root * decay * dx, (1.5 - x) * root * decay * dx)
+
+
+_G_K = math.sqrt(_X_K) * math.exp(-_X_K) + math.sqrt(math.pi) / 2 * math.erfc(math.sqrt(_X_K))
+_GAMMA_5_2 = 3 * math.sqrt(math.pi) / 4
+_LOSS_K = _GAMMA_5_2 - 1.5 * _G_K - _X_K**1.5 * math.exp(-_X_K)  # loss(x_k) = γ(5/2, x_k)
+_WEIGHT_0 = math.sqrt(math.pi) / 2 - _G_K  # G(0) - G(x_k)
+
+
+def _magsac(x: Array) -> tuple[Array, Array]:
+    """MAGSAC++'s weight `w ∈ [0, 1]` and score contribution `1 - loss/loss(x_k) ∈ [0, 1]` of
+    matches with normalised squared residuals `x = r² / (2σ_max²)`."""
+    x = jnp.minimum(x, _X_K)  # beyond the bound: zero weight, zero score, zero gradient
+    g, power = _gamma_terms(x)
+    lower = _GAMMA_5_2 - 1.5 * g - power  # γ(5/2, x)
+    loss = lower + x * (g - _G_K)
+    # clipped: `G(x_k)` rounds differently in the constant and in the array's dtype
+    return jnp.maximum(g - _G_K, 0.0) / _WEIGHT_0, jnp.maximum(1.0 - loss / _LOSS_K, 0.0)
+
+
+def _normalised_residuals(h: Array, src: Array, dst: Array, scale: float) -> Array:
+    """`|H·src - dst|² / (2σ_max²)` for homographies `(..., 3, 3)` and matches `(N, 2)`."""
+    d = transform_points(h, src) - dst
+    return jnp.sum(d * d, axis=-1) * scale
+
+
+def _oriented(s: Array, d: Array) -> Array:
+    """Whether the four triangles of 4-point samples `(..., 4, 2)` have the same (strict)
+    orientation in `s` and `d`."""
+
+    def areas(p):
+        q = jnp.roll(p, -1, axis=-2) - p  # p[k+1] - p[k]
+        r = jnp.roll(p, -2, axis=-2) - p  # p[k+2] - p[k]
+        return q[..., 0] * r[..., 1] - q[..., 1] * r[..., 0]  # triangles (k, k+1, k+2)
+
+    return jnp.all(areas(s) * areas(d) > 0, axis=-1)
+
+
+def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float, iterations: int):
+    """σ-consensus++: `iterations` MAGSAC++-weighted DLTs from `h`; returns the estimate and the
+    weights of the last DLT."""
+
+    def step(_, carry):
+        h, _ = carry
+        w = jnp.where(valid, _magsac(_normalised_residuals(h, src, dst, scale))[0], 0.0)
+        new, ok = homography_from_points(src, dst, w, return_valid=True)
+        return jnp.where(ok, new, h), w  # a degenerate fit keeps the previous estimate
+
+    return jax.lax.fori_loop(0, iterations, step, (h, jnp.zeros_like(valid, h.dtype)))
+
+
+def _evaluate(h: Array, src: Array, dst: Array, valid: Array, scale: float, threshold: float):
+    """Score, inlier mask and inlier count of homographies `(..., 3, 3)`."""
+    x = _normalised_residuals(h, src, dst, scale)
+    score = jnp.sum(jnp.where(valid, _magsac(x)[1], 0.0), axis=-1)
+    inliers = valid & (x < threshold**2 * scale)
+    return score, inliers, jnp.sum(inliers, axis=-1)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("threshold", "confidence", "max_hypotheses", "batch_size",
+                     "refine_iterations", "min_inliers"),
+)
+def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batch_size,
+            refine_iterations, min_inliers) -> RansacResult:
+    n = src.shape[0]
+    scale = 1.0 / (2.0 * (threshold * _SIGMA_MAX_PER_THRESHOLD) ** 2)
+    valid = valid & jnp.all(jnp.isfinite(src), axis=-1) & jnp.all(jnp.isfinite(dst), axis=-1)
+    # double where: invalid matches (NaN included) never reach the arithmetic or the gradient
+    src = jnp.where(valid[:, None], src, 0.0)
+    dst = jnp.where(valid[:, None], dst, 0.0)
+    num_valid = jnp.sum(valid).astype(jnp.int32)
+    order = jnp.argsort(~valid, stable=True).astype(jnp.int32)  # valid matches first
+    # the search chooses a sample; it carries no gradient (only the final estimate does)
+    s_search, d_search = jax.lax.stop_gradient(src), jax.lax.stop_gradient(dst)
+    log_failure = math.log1p(-confidence)
+
+    def body(state):
+        drawn, _, best_score, best_sample, _ = state
+        u = jax.random.uniform(jax.random.fold_in(key, drawn), (batch_size, 4), src.dtype)
+        picked = jnp.minimum((u * num_valid).astype(jnp.int32), jnp.maximum(num_valid - 1, 0))
+        sample = order[picked]  # (batch, 4)
+        s4, d4 = s_search[sample], d_search[sample]
+        h = quad_to_quad(s4, d4)
+        usable = _oriented(s4, d4) & jnp.any(h != 0, axis=(-2, -1))
+        score = _evaluate(h, s_search, d_search, valid, scale, threshold)[0]
+        score = jnp.where(usable, score, -jnp.inf)
+        b = jnp.argmax(score)
+        h_lo, _ = _refine(h[b], s_search, d_search, valid, scale, refine_iterations)
+        lo_score, _, lo_count = _evaluate(h_lo, s_search, d_search, valid, scale, threshold)
+        better = usable[b] & (lo_score > best_score)
+        best_score = jnp.where(better, lo_score, best_score)
+        best_sample = jnp.where(better, sample[b], best_sample)
+        # the adaptive bound from the best model's inlier ratio ε: log(1-conf) / log(1-ε⁴)
+        ratio = lo_count / jnp.maximum(num_valid, 1)
+        p = jnp.clip(ratio.astype(src.dtype) ** 4, jnp.finfo(src.dtype).tiny, 1.0 - 1e-7)
+        needed = jnp.ceil(log_failure / jnp.log1p(-p))
+        needed = jnp.where(better, jnp.minimum(needed, max_hypotheses), state[1])
+        return drawn + batch_size, needed.astype(jnp.int32), best_score, best_sample, better
+
+    def cond(state):
+        drawn, needed = state[0], state[1]
+        return (num_valid >= 4) & (drawn < needed)
+
+    init = (jnp.int32(0), jnp.int32(max_hypotheses), jnp.asarray(-jnp.inf, src.dtype),
+            jnp.zeros(4, jnp.int32), jnp.bool_(False))
+    drawn, _, best_score, best_sample, _ = jax.lax.while_loop(cond, body, init)
+    found = best_score > -jnp.inf
+
+    # the final, differentiable estimate: the same σ-consensus++ from the chosen sample
+    h0 = quad_to_quad(src[best_sample], dst[best_sample])
+    h, weights = _refine(h0, src, dst, valid, scale, refine_iterations)
+    score, inliers, count = _evaluate(h, src, dst, valid, scale, threshold)
+    success = (found & (count >= min_inliers) & jnp.all(jnp.isfinite(h))
+               & jnp.any(h != 0))
+    return RansacResult(
+        homography=jnp.where(success, h, 0.0),
+        inliers=inliers & success,
+        num_inliers=jnp.where(success, count, 0).astype(jnp.int32),
+        score=jnp.where(found, score, 0.0),
+        weights=jnp.where(success, weights, 0.0),
+        num_valid=num_valid,
+        num_hypotheses=drawn,
+        success=success,
+    )
+
+
+def _check_key(key) -> Array:
+    k = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if jnp.issubdtype(k.dtype, jax.dtypes.prng_key):
+        if k.shape != ():
+            raise ValueError(f"`key` must be a single PRNG key (shape ()), got shape {k.shape}")
+        return k
+    if k.dtype != jnp.uint32 or k.shape != (2,):
+        raise TypeError(
+            "`key` must be a PRNG key (`jax.random.key(seed)` or `jax.random.PRNGKey(seed)`), got "
+            f"dtype {k.dtype} and shape {k.shape}"
+        )
+    return k
+
+
+def ransac_homography(
+    src: Float[ArrayLike, "N 2"],
+    dst: Float[ArrayLike, "N 2"],
+    key: Shaped[ArrayLike, "*k"],
+    *,
+    valid: Bool[ArrayLike, " N"] | None = None,
+    threshold: float = 3.0,
+    confidence: float = 0.999,
+    max_hypotheses: int = 4096,
+    batch_size: int = 64,
+    refine_iterations: int = 5,
+    min_inliers: int = 8,
+) -> RansacResult:
+    """The homography that most matches `src[i] -> dst[i]` agree with, robust to outliers.
+
+    MAGSAC++-scored RANSAC over closed-form 4-point hypotheses, with oriented-constraint sample
+    rejection, σ-consensus++ local optimisation by weighted DLT and the adaptive stopping rule (the
+    module notes give every element). One pair of images; `jax.vmap` over `(src, dst, key, valid)`
+    for batches, with pairs of different match counts padded to one `N` and masked by `valid`, so
+    one compiled program serves them all. The final estimate is differentiable w.r.t. `src` and
+    `dst` (the choice of the minimal sample is piecewise constant; the weighted DLTs after it are
+    smooth), with finite gradients, zero at invalid matches.
+
+    To refine photometrically: `refine_corners(template, image, result.corners(template.shape[:2]))`
+    with `src` in template pixels and `dst` in image pixels (`result.corners(shape)` is
+    `transform_points(result.homography, template_corners(shape))`).
+
+    **Arguments:**
+    - `src`, `dst`: `(N, 2)` matched `(x, y)` points in pixels (source image, destination image),
+      N ≥ 4 (pad smaller sets and mask them). float32 is kept, float64 is used where given.
+    - `key`: a JAX PRNG key; the result is a deterministic function of it.
+    - `valid`: optional `(N,)` bool, False for padding; NaN/Inf matches count as invalid too.
+    - `threshold`: reprojection error in pixels (in `dst`) below which a match is an inlier
+      (`inliers`, `num_inliers`, the stopping rule), and MAGSAC++'s `σ_max` (weights and score
+      reach 0 at `3.64·threshold`). The default is OpenCV's.
+    - `confidence`: the probability, for the stopping rule, of having drawn an all-inlier sample.
+    - `max_hypotheses`: the most minimal samples drawn (rounded up to a multiple of `batch_size`).
+    - `batch_size`: samples drawn and scored at once (one loop step).
+    - `refine_iterations`: weighted DLTs per local optimisation and in the final estimate.
+    - `min_inliers`: the fewest inliers for `success` (default 8, twice the minimal sample, so that
+      a model supported only by its own sample and chance matches is not a success).
+
+    **Returns:** a `RansacResult`. `success=False` (zero homography, no inliers) when there are
+    fewer than 4 valid matches, every sample is degenerate or mirrored, or the best model has
+    fewer than `min_inliers` inliers; never an exception inside `jit`.
+    """
+    s, d = as_points(src, "src"), as_points(dst, "dst")
+    if s.ndim != 2 or d.ndim != 2:
+        raise ValueError(
+            f"`src` and `dst` must have shape (N, 2) (use jax.vmap for batches), got shapes "
+            f"{s.shape} and {d.shape}"
+        )
+    n = s.shape[0]
+    if d.shape[0] != n:
+        raise ValueError(f"`src` and `dst` must have the same N, got {n} and {d.shape[0]}")
+    if n < 4:
+        raise ValueError(f"`src` needs N ≥ 4 matches (pad and mask with `valid`), got N = {n}")
+    if valid is None:
+        v = jnp.ones(n, bool)
+    else:
+        check_trailing(valid, "valid", (n,), f"({n},) (one flag per match)")
+        v = jnp.asarray(valid)
+        if v.ndim != 1 or v.dtype != jnp.bool_:
+            raise (TypeError if v.dtype != jnp.bool_ else ValueError)(
+                f"`valid` must be a bool array of shape ({n},), got {v.dtype} of shape {v.shape}"
+            )
+    k = _check_key(key)
+    if not (isinstance(threshold, int | float) and threshold > 0):
+        raise ValueError(f"`threshold` must be a positive number of pixels, got {threshold!r}")
+    if not (isinstance(confidence, float) and 0 < confidence < 1):
+        raise ValueError(f"`confidence` must be a float in (0, 1), got {confidence!r}")
+    for name, value in (("max_hypotheses", max_hypotheses), ("batch_size", batch_size),
+                        ("refine_iterations", refine_iterations), ("min_inliers", min_inliers)):
+        if not (isinstance(value, int | np.integer) and value >= 1):
+            raise ValueError(f"`{name}` must be a positive int, got {value!r}")
+    dtype, out_dtype = compute_dtype(s.dtype, d.dtype)
+    steps = -(-int(max_hypotheses) // int(batch_size))
+    result = _ransac(
+        s.astype(dtype), d.astype(dtype), k, v, threshold=float(threshold),
+        confidence=float(confidence), max_hypotheses=steps * int(batch_size),
+        batch_size=int(batch_size), refine_iterations=int(refine_iterations),
+        min_inliers=int(min_inliers),
+    )
+    if out_dtype != dtype:
+        result = eqx.tree_at(lambda r: (r.homography, r.score, r.weights), result,
+                             (result.homography.astype(out_dtype), result.score.astype(out_dtype),
+                              result.weights.astype(out_dtype)))
+    return result
