@@ -15,6 +15,8 @@ from .losses import photometric_residuals as photometric_residuals
 from .pyramid import default_levels as default_levels
 from .pyramid import gaussian_pyramid as gaussian_pyramid
 from .pyramid import pyr_down as pyr_down
+from .ransac import RansacResult as RansacResult
+from .ransac import ransac_homography as ransac_homography
 from .refine import RefineResult as RefineResult
 from .refine import refine_corners as refine_corners
 from .sampling import sample as sample
@@ -37,6 +39,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "NormalEquationsLevenbergMarquardt",
+    "RansacResult",
     "RefineResult",
     "adjugate",
     "check_correspondences",
@@ -53,6 +56,7 @@ __all__ = [
     "pyr_down",
     "quad_to_quad",
     "quad_to_square",
+    "ransac_homography",
     "rectify",
     "refine_corners",
     "sample",

@@ -260,13 +260,27 @@ def check_correspondences(
     src: Float[ArrayLike, "*batch N 2"],
     dst: Float[ArrayLike, "*batch N 2"],
     weights: Float[ArrayLike, "*batch N"] | None = None,
+    *,
+    valid: Bool[ArrayLike, "*batch N"] | None = None,
 ) -> None:
     """Raise `ValueError` naming the first degenerate correspondence set; do nothing otherwise.
 
     The eager counterpart of `homography_from_points(..., return_valid=True)` for notebooks and
     scripts (it reads values, so it cannot run under `jit`). Shape and dtype errors are raised as
-    by `homography_from_points`.
+    by `homography_from_points`. `valid`, optional `(..., N)` bool (as in `ransac_homography`),
+    masks padded matches: they are ignored whatever their values, and a set with fewer than 4
+    valid matches raises.
     """
+    if valid is not None:
+        check_trailing(valid, "valid", (jnp.shape(src)[-2],), "(..., N) bool (one per match)")
+        v = np.asarray(valid, bool)
+        count = v.sum(axis=-1)
+        if (count < 4).any():
+            raise ValueError(f"a correspondence set has only {int(count.min())} valid matches "
+                             "(`valid`), and a homography needs at least 4")
+        src = np.where(v[..., None], np.asarray(src), 0)
+        dst = np.where(v[..., None], np.asarray(dst), 0)
+        weights = np.where(v, 1.0 if weights is None else np.asarray(weights), 0.0)
     s, d, w, _, eps = _prepare(src, dst, weights)
     _, diagnosis = widened_call(lambda s, d, w: _fit(s, d, w, eps), s, d, w)
     diagnosis = _Diagnosis(*(np.asarray(flag) for flag in diagnosis))

@@ -29,8 +29,8 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    *soft inlier count* `Σ (1 - loss(x_i) / loss(x_k))` over the valid matches: a perfect match
    counts 1, one beyond `3.64·threshold` counts 0, and between, a match counts by how plausible
    its error is under every noise level at once. No σ to tune; `threshold` is the scale.
-4. **Local optimisation: σ-consensus++.** The best hypothesis of every batch is refined by
-   iteratively re-weighted least squares: `refine_iterations` weighted DLTs
+4. **Local optimisation: σ-consensus++.** The best hypothesis of a batch, when it beats every
+   sample scored before it (as in LO-RANSAC), is refined by iteratively re-weighted least squares: `refine_iterations` weighted DLTs
    (`homography_from_points`), each weighted by MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)`
    (1 at `r = 0`, 0 from `r = 3.64·threshold` on) under the previous estimate. A DLT that degenerates
    keeps the previous estimate. The refined model is scored like the samples and replaces the best
@@ -72,7 +72,7 @@ from .warp import template_corners
 __all__ = ["RansacResult", "ransac_homography"]
 
 # √(χ²₄ quantile at 0.99): the residual at which MAGSAC++ gives a match zero weight, in σ_max;
-# σ_max is `threshold` itself (σ_max = threshold / 3.64 cost 0.3-0.8x in accuracy on 1 px noise).
+# σ_max is `threshold` itself (threshold / 3.64 gave 1.1-1.6x larger errors at 1 px noise).
 _SIGMA_QUANTILE = 3.64
 _X_K = _SIGMA_QUANTILE**2 / 2
 _SIGMA_MAX_PER_THRESHOLD = 1.0
@@ -188,7 +188,7 @@ def _evaluate(h: Array, src: Array, dst: Array, valid: Array, scale: float, thre
     x = _normalised_residuals(h, src, dst, scale)
     score = jnp.sum(jnp.where(valid, _magsac(x)[1], 0.0), axis=-1)
     inliers = valid & (x < threshold**2 * scale)
-    return score, inliers, jnp.sum(inliers, axis=-1)
+    return score, inliers, jnp.sum(inliers, axis=-1, dtype=jnp.int32)
 
 
 @functools.partial(
@@ -210,8 +210,13 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     s_search, d_search = jax.lax.stop_gradient(src), jax.lax.stop_gradient(dst)
     log_failure = math.log1p(-confidence)
 
+    def local_optimisation(h):
+        h_lo, _ = _refine(h, s_search, d_search, valid, scale, refine_iterations)
+        score, _, count = _evaluate(h_lo, s_search, d_search, valid, scale, threshold)
+        return score, count
+
     def body(state):
-        drawn, _, best_score, best_sample, _ = state
+        drawn, needed, best_score, best_sample, best_raw = state
         u = jax.random.uniform(jax.random.fold_in(key, drawn), (batch_size, 4), src.dtype)
         picked = jnp.minimum((u * num_valid).astype(jnp.int32), jnp.maximum(num_valid - 1, 0))
         sample = order[picked]  # (batch, 4)
@@ -221,24 +226,28 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
         score = _evaluate(h, s_search, d_search, valid, scale, threshold)[0]
         score = jnp.where(usable, score, -jnp.inf)
         b = jnp.argmax(score)
-        h_lo, _ = _refine(h[b], s_search, d_search, valid, scale, refine_iterations)
-        lo_score, _, lo_count = _evaluate(h_lo, s_search, d_search, valid, scale, threshold)
-        better = usable[b] & (lo_score > best_score)
+        # LO-RANSAC: optimise only a sample that beats the best sample so far
+        new_raw = score[b] > best_raw
+        lo_score, lo_count = jax.lax.cond(
+            new_raw, local_optimisation,
+            lambda _: (jnp.asarray(-jnp.inf, src.dtype), jnp.int32(0)), h[b])
+        better = new_raw & (lo_score > best_score)
         best_score = jnp.where(better, lo_score, best_score)
         best_sample = jnp.where(better, sample[b], best_sample)
         # the adaptive bound from the best model's inlier ratio ε: log(1-conf) / log(1-ε⁴)
         ratio = lo_count / jnp.maximum(num_valid, 1)
         p = jnp.clip(ratio.astype(src.dtype) ** 4, jnp.finfo(src.dtype).tiny, 1.0 - 1e-7)
-        needed = jnp.ceil(log_failure / jnp.log1p(-p))
-        needed = jnp.where(better, jnp.minimum(needed, max_hypotheses), state[1])
-        return drawn + batch_size, needed.astype(jnp.int32), best_score, best_sample, better
+        bound = jnp.ceil(log_failure / jnp.log1p(-p))
+        needed = jnp.where(better, jnp.minimum(bound, max_hypotheses).astype(jnp.int32), needed)
+        best_raw = jnp.maximum(best_raw, score[b])
+        return drawn + batch_size, needed, best_score, best_sample, best_raw
 
     def cond(state):
         drawn, needed = state[0], state[1]
         return (num_valid >= 4) & (drawn < needed)
 
     init = (jnp.int32(0), jnp.int32(max_hypotheses), jnp.asarray(-jnp.inf, src.dtype),
-            jnp.zeros(4, jnp.int32), jnp.bool_(False))
+            jnp.zeros(4, jnp.int32), jnp.asarray(-jnp.inf, src.dtype))
     drawn, _, best_score, best_sample, _ = jax.lax.while_loop(cond, body, init)
     found = best_score > -jnp.inf
 

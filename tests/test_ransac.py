@@ -1,0 +1,275 @@
+"""ransac_homography: shapes, dtypes, known values, batching, gradients, bad input, references.
+
+Every call uses N = 64 matches and the same options where it can, so that the module's jitted
+search compiles once per dtype and transform.
+"""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import kornia
+import numpy as np
+import pytest
+import torch
+from jax.test_util import check_grads
+
+import persp_jax as pj
+from persp_jax import ransac
+
+N = 64
+H_TRUE = np.array([[1.05, 0.08, 12.0], [-0.04, 0.97, 7.0], [2e-4, -1e-4, 1.0]])
+SHAPE = (120, 160)  # (h, w) of the image whose rectangle measures the error
+
+
+def _matches(seed, outliers=0.0, noise=0.0, n=N):
+    rng = np.random.default_rng(seed)
+    src = rng.uniform([0, 0], [SHAPE[1] - 1, SHAPE[0] - 1], (n, 2))
+    dst = np.asarray(pj.transform_points(H_TRUE, src)) + rng.normal(0, noise, (n, 2))
+    bad = rng.permutation(n)[: int(round(outliers * n))]
+    dst[bad] = rng.uniform([0, 0], [SHAPE[1] - 1, SHAPE[0] - 1], (len(bad), 2))
+    is_inlier = np.ones(n, bool)
+    is_inlier[bad] = False
+    return src, dst, is_inlier
+
+
+def _corner_error(h):
+    corners = pj.template_corners(SHAPE, jnp.float64)
+    got = np.asarray(pj.transform_points(np.asarray(h, np.float64), corners))
+    return np.linalg.norm(got - np.asarray(pj.transform_points(H_TRUE, corners)), axis=-1).mean()
+
+
+KEY = jax.random.key(0)
+
+
+# ------------------------------------------------------------------------------ shapes, dtypes
+
+
+def test_shapes_and_dtypes_float64():
+    src, dst, _ = _matches(0, 0.3, 0.5)
+    r = pj.ransac_homography(src, dst, KEY)
+    assert isinstance(r, pj.RansacResult)
+    assert r.homography.shape == (3, 3) and r.homography.dtype == jnp.float64
+    assert r.inliers.shape == (N,) and r.inliers.dtype == jnp.bool_
+    assert r.weights.shape == (N,) and r.weights.dtype == jnp.float64
+    for field in (r.num_inliers, r.num_valid, r.num_hypotheses):
+        assert field.shape == () and jnp.issubdtype(field.dtype, jnp.integer)
+    assert r.score.shape == () and r.success.shape == () and bool(r.success)
+    assert int(r.num_valid) == N and int(r.num_inliers) == int(r.inliers.sum())
+    assert 0 < float(r.score) <= N and np.all((r.weights >= 0) & (r.weights <= 1))
+    assert r.corners(SHAPE).shape == (4, 2)
+
+
+def test_float32_kept_and_accurate():
+    src, dst, _ = _matches(1, 0.3, 0.5)
+    r = pj.ransac_homography(src.astype(np.float32), dst.astype(np.float32), KEY)
+    assert r.homography.dtype == jnp.float32 and r.weights.dtype == jnp.float32
+    assert bool(r.success) and _corner_error(r.homography) < 0.5
+
+
+def test_legacy_uint32_key_accepted():
+    src, dst, _ = _matches(0, 0.3, 0.5)
+    r = pj.ransac_homography(src, dst, jax.random.PRNGKey(0))
+    assert bool(r.success)
+
+
+# ------------------------------------------------------------------------------ known values
+
+
+def test_exact_recovery_without_outliers():
+    src, dst, _ = _matches(2)
+    r = pj.ransac_homography(src, dst, KEY)
+    assert bool(r.success) and int(r.num_inliers) == N
+    np.testing.assert_allclose(np.asarray(r.homography), H_TRUE, rtol=1e-9, atol=1e-11)
+    # the first batch finds an all-inlier model, and the adaptive bound stops the search there
+    assert int(r.num_hypotheses) == 64
+
+
+def test_recovery_with_half_outliers():
+    src, dst, is_inlier = _matches(3, 0.5, 0.5)
+    r = pj.ransac_homography(src, dst, KEY)
+    assert bool(r.success)
+    assert _corner_error(r.homography) < 0.5
+    inliers = np.asarray(r.inliers)
+    assert np.mean(inliers == is_inlier) > 0.95 and inliers[is_inlier].mean() > 0.95
+
+
+def test_corners_are_the_mapped_rectangle():
+    src, dst, _ = _matches(0, 0.3, 0.5)
+    r = pj.ransac_homography(src, dst, KEY)
+    np.testing.assert_allclose(
+        r.corners(SHAPE), pj.transform_points(r.homography, pj.template_corners(SHAPE)))
+
+
+def test_mirrored_samples_are_rejected():
+    # dst is src mirrored: every sample flips orientation, so no hypothesis is scored
+    src, _, _ = _matches(4)
+    dst = src * np.array([-1.0, 1.0])
+    r = pj.ransac_homography(src, dst, KEY)
+    assert not bool(r.success) and int(r.num_hypotheses) == 4096
+    assert ransac._oriented(jnp.asarray(src[:4]), jnp.asarray(src[:4] + 3.0))
+
+
+# ------------------------------------------------------------------------------ batching, jit
+
+
+def _padded_batch():
+    srcs, dsts, valids, counts = [], [], [], (64, 40, 25)
+    for seed, count in enumerate(counts):
+        s, d, _ = _matches(10 + seed, 0.3, 0.5)
+        v = np.arange(N) < count
+        srcs.append(np.where(v[:, None], s, 0.0))
+        dsts.append(np.where(v[:, None], d, 0.0))
+        valids.append(v)
+    keys = jax.random.split(KEY, len(counts))
+    return np.stack(srcs), np.stack(dsts), keys, np.stack(valids)
+
+
+def test_vmap_over_padded_batch_equals_loop():
+    srcs, dsts, keys, valids = _padded_batch()
+    batched = jax.vmap(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v))(
+        srcs, dsts, keys, valids)
+    for i in range(len(srcs)):
+        one = pj.ransac_homography(srcs[i], dsts[i], keys[i], valid=valids[i])
+        np.testing.assert_allclose(batched.homography[i], one.homography, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(batched.inliers[i], one.inliers)
+        assert int(batched.num_valid[i]) == int(valids[i].sum())
+        assert not np.any(np.asarray(one.inliers)[~valids[i]])
+    assert np.all(batched.success)
+
+
+def test_jit_does_not_recompile_for_other_valid_counts():
+    srcs, dsts, keys, valids = _padded_batch()
+    traces = []
+
+    @jax.jit
+    def estimate(s, d, k, v):
+        traces.append(1)
+        return pj.ransac_homography(s, d, k, valid=v).homography
+
+    for i in range(len(srcs)):
+        estimate(srcs[i], dsts[i], keys[i], valids[i])
+    assert len(traces) == 1
+
+
+# ------------------------------------------------------------------------------ gradients
+
+
+def test_gradient_matches_finite_differences():
+    src, dst, _ = _matches(5, 0.25, 0.5, n=N)
+    probe = np.random.default_rng(0).normal(size=(3, 3))
+
+    def f(s, d):
+        return jnp.sum(pj.ransac_homography(s, d, KEY).homography * probe)
+
+    check_grads(f, (src, dst), order=1, modes=("fwd", "rev"), eps=1e-6, atol=1e-5, rtol=1e-5)
+    g = jax.grad(f, argnums=(0, 1))(src, dst)
+    assert all(np.all(np.isfinite(x)) for x in g)
+    assert np.any(np.asarray(g[1]) != 0)
+
+
+def test_gradient_is_finite_at_exact_matches():
+    src, dst, _ = _matches(2)
+    g = jax.grad(lambda d: jnp.sum(pj.ransac_homography(src, d, KEY).homography))(dst)
+    assert np.all(np.isfinite(g)) and np.any(g != 0)
+
+
+# ------------------------------------------------------------------------------ bad input
+
+
+def _bad_cases():
+    src, dst, _ = _matches(6)
+    rng = np.random.default_rng(7)
+    few = np.arange(N) < 3
+    line = np.stack([np.linspace(0, 100, N), np.linspace(5, 50, N)], axis=-1)
+    yield "fewer than 4 valid", src, dst, few
+    yield "all identical", np.full((N, 2), 5.0), np.full((N, 2), 9.0), None
+    yield "all NaN", np.full((N, 2), np.nan), dst, None
+    yield "all outliers", src, rng.uniform(0, 160, (N, 2)), None
+    yield "all collinear", line, line * 2.0 + 1.0, None
+
+
+@pytest.mark.parametrize("case", list(_bad_cases()), ids=lambda c: c[0])
+def test_bad_input_is_flagged_finite_with_finite_gradients(case):
+    _, src, dst, valid = case
+
+    def f(s, d):
+        r = pj.ransac_homography(s, d, KEY, valid=valid)
+        return jnp.sum(r.homography), r
+
+    (value, r), grads = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(src, dst)
+    assert not bool(r.success)
+    np.testing.assert_array_equal(r.homography, np.zeros((3, 3)))
+    assert not np.any(r.inliers) and int(r.num_inliers) == 0
+    assert np.isfinite(float(value)) and np.isfinite(float(r.score))
+    assert all(np.all(np.isfinite(g)) for g in grads)
+
+
+def test_some_nan_matches_are_dropped():
+    src, dst, _ = _matches(8, 0.2, 0.5)
+    src[[3, 9]] = np.nan
+    dst[17] = np.inf
+
+    def f(d):
+        r = pj.ransac_homography(src, d, KEY)
+        return jnp.sum(r.homography), r
+
+    (_, r), g = jax.value_and_grad(f, has_aux=True)(dst)
+    assert bool(r.success) and int(r.num_valid) == N - 3
+    assert not np.any(np.asarray(r.inliers)[[3, 9, 17]])
+    assert np.all(np.isfinite(g)) and np.all(np.asarray(g)[[3, 9, 17]] == 0)
+    assert _corner_error(r.homography) < 1.0
+
+
+def test_check_correspondences_covers_the_degenerate_cases():
+    src, dst, _ = _matches(6)
+    with pytest.raises(ValueError, match="only 3 valid"):
+        pj.check_correspondences(src, dst, valid=np.arange(N) < 3)
+    with pytest.raises(ValueError, match="collinear"):
+        pj.check_correspondences(np.full((N, 2), 5.0), np.full((N, 2), 9.0), valid=np.ones(N, bool))
+    with pytest.raises(ValueError, match="NaN"):
+        pj.check_correspondences(np.where(np.arange(N)[:, None] == 2, np.nan, src), dst)
+    padded = np.where(np.arange(N)[:, None] < 10, src, np.nan)
+    pj.check_correspondences(padded, dst, valid=np.arange(N) < 10)  # padding ignored
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "name"),
+    [
+        (dict(src=np.zeros((N, 3))), ValueError, "src"),
+        (dict(dst=np.zeros((N - 1, 2))), ValueError, "dst"),
+        (dict(src=np.zeros((2, N, 2)), dst=np.zeros((2, N, 2))), ValueError, "vmap"),
+        (dict(src=np.zeros((3, 2)), dst=np.zeros((3, 2))), ValueError, "N ≥ 4"),
+        (dict(src=np.zeros((N, 2), complex)), TypeError, "src"),
+        (dict(valid=np.ones(N)), TypeError, "valid"),
+        (dict(valid=np.ones(N - 1, bool)), ValueError, "valid"),
+        (dict(key=np.zeros(2, np.float32)), TypeError, "key"),
+        (dict(key=jax.random.split(KEY, 2)), ValueError, "key"),
+        (dict(threshold=-1.0), ValueError, "threshold"),
+        (dict(confidence=1.0), ValueError, "confidence"),
+        (dict(batch_size=0), ValueError, "batch_size"),
+    ],
+)
+def test_bad_arguments_raise_naming_them(kwargs, error, name):
+    args = dict(src=np.zeros((N, 2)), dst=np.zeros((N, 2)), key=KEY) | kwargs
+    with pytest.raises(error, match=name):
+        pj.ransac_homography(args.pop("src"), args.pop("dst"), args.pop("key"), **args)
+
+
+# ------------------------------------------------------------------------------ references
+
+
+def test_agrees_with_opencv_and_kornia_on_an_easy_case():
+    src, dst, is_inlier = _matches(9, 0.2, 0.3)
+    r = pj.ransac_homography(src, dst, KEY)
+    h_cv, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, 3.0)
+    torch.manual_seed(0)
+    h_k, inl_k = kornia.geometry.ransac.RANSAC("homography", inl_th=3.0)(
+        torch.from_numpy(src), torch.from_numpy(dst))
+    corners = pj.template_corners(SHAPE, jnp.float64)
+    ours = np.asarray(r.corners(SHAPE))
+    for other in (h_cv, h_k.numpy()):
+        theirs = np.asarray(pj.transform_points(np.asarray(other, np.float64), corners))
+        assert np.abs(ours - theirs).max() < 0.5
+    np.testing.assert_array_equal(np.asarray(r.inliers), mask.ravel().astype(bool))
+    assert np.mean(np.asarray(r.inliers) == inl_k.numpy()) > 0.95
+    assert _corner_error(r.homography) < 0.3
