@@ -30,10 +30,11 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    counts 1, one beyond `3.64·threshold` counts 0, and between, a match counts by how plausible
    its error is under every noise level at once. No σ to tune; `threshold` is the scale.
 4. **Local optimisation: σ-consensus++.** The best hypothesis of a batch, when it beats every
-   sample scored before it (as in LO-RANSAC), is refined by iteratively re-weighted least squares: `refine_iterations` weighted DLTs
-   (`homography_from_points`), each weighted by MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)`
-   (1 at `r = 0`, 0 from `r = 3.64·threshold` on) under the previous estimate. A DLT that degenerates
-   keeps the previous estimate. The refined model is scored like the samples and replaces the best
+   sample scored before it (as in LO-RANSAC), is refined by iteratively re-weighted least
+   squares: `refine_iterations` weighted DLTs (`homography_from_points`), each weighted by
+   MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)` (1 at `r = 0`, 0 from `r = 3.64·threshold` on) under
+   the previous estimate. A DLT that degenerates keeps the previous estimate. The refined model is
+   scored like the samples and replaces the best
    so far when its score is higher.
 5. **Stopping rule.** After each batch the adaptive RANSAC bound is updated from the best model's
    inlier ratio `ε` (matches with `r < threshold` over valid matches): the search stops once
@@ -93,7 +94,8 @@ class RansacResult(eqx.Module):
     - `success`: a non-degenerate, finite model with at least `min_inliers` inliers was found.
 
     `corners(template_shape)` maps the corners of an `(h, w)` image (`template_corners`) through
-    `homography`: the start for `refine_corners(template, image, result.corners(template.shape[:2]))`.
+    `homography`: the start for
+    `refine_corners(template, image, result.corners(template.shape[:2]))`.
     """
 
     homography: Float[Array, "*batch 3 3"]
@@ -198,7 +200,6 @@ def _evaluate(h: Array, src: Array, dst: Array, valid: Array, scale: float, thre
 )
 def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batch_size,
             refine_iterations, min_inliers) -> RansacResult:
-    n = src.shape[0]
     scale = 1.0 / (2.0 * (threshold * _SIGMA_MAX_PER_THRESHOLD) ** 2)
     valid = valid & jnp.all(jnp.isfinite(src), axis=-1) & jnp.all(jnp.isfinite(dst), axis=-1)
     # double where: invalid matches (NaN included) never reach the arithmetic or the gradient
