@@ -41,6 +41,7 @@ times its largest. `homography_from_points(..., return_valid=True)` flags them u
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -81,7 +82,7 @@ def _hartley(points: Array, weights: Array, total: Array) -> tuple[Array, Mat3, 
     mean_radius = jnp.sum(weights * radius, axis=-1) / total
     # all points at one place: any scale keeps the arithmetic finite (the set is flagged)
     mean_radius = jnp.where(mean_radius > jnp.finfo(points.dtype).tiny, mean_radius, 1.0)
-    s = np.sqrt(2.0) / mean_radius
+    s = math.sqrt(2.0) / mean_radius  # a Python float: an np.float64 would promote under vmap
     cx, cy = centre[..., 0], centre[..., 1]
     forward = ((s, 0, -s * cx), (0, s, -s * cy), (0, 0, 1))
     inverse = ((1 / s, 0, cx), (0, 1 / s, cy), (0, 0, 1))
