@@ -1,0 +1,197 @@
+"""Robust homography estimation: `ransac_homography` against OpenCV and kornia on the same matches.
+
+Real matches: SIFT (OpenCV) between skimage.data photographs and perspective warps of them with
+known homographies, with a gain change and noise; the matcher's own outliers (Lowe's ratio 0.85).
+Synthetic matches: uniform points in a 640x480 image, a random homography, Gaussian noise, uniform
+outliers. Every method sees the same matches. A trial succeeds when the mean error of the
+image rectangle's four corners is under 2 px. Times: medians per pair, one pair at a time (ours
+jitted and compiled), and ours in a vmapped batch of BATCH pairs padded to one N.
+
+    python bench/ransac.py            # full
+    python bench/ransac.py --quick    # a smoke run
+"""
+
+import argparse
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import kornia
+import numpy as np
+import skimage.data
+import torch
+
+import persp_jax as pj
+
+BATCH = 32
+THRESHOLD = 3.0
+
+
+def corner_error(h, h_true, shape):
+    if h is None or not np.all(np.isfinite(h)) or not np.any(h):
+        return np.inf
+    c = np.array([[0, 0], [shape[1] - 1, 0], [shape[1] - 1, shape[0] - 1], [0, shape[0] - 1]],
+                 np.float64)[None]
+    a = cv2.perspectiveTransform(c, np.asarray(h, np.float64))[0]
+    b = cv2.perspectiveTransform(c, h_true)[0]
+    return float(np.linalg.norm(a - b, axis=1).mean())
+
+
+def random_homography(rng, shape, strength):
+    h, w = shape
+    src = np.float32([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]])
+    dst = (src + rng.uniform(-strength, strength, (4, 2)) * [w, h]).astype(np.float32)
+    return cv2.getPerspectiveTransform(src, dst).astype(np.float64)
+
+
+def synthetic(rng, n, outliers, noise, shape=(480, 640)):
+    h_true = random_homography(rng, shape, 0.15)
+    src = rng.uniform([0, 0], [shape[1] - 1, shape[0] - 1], (n, 2))
+    dst = cv2.perspectiveTransform(src[None], h_true)[0] + rng.normal(0, noise, (n, 2))
+    k = int(round(outliers * n))
+    dst[:k] = rng.uniform([0, 0], [shape[1] - 1, shape[0] - 1], (k, 2))
+    return src.astype(np.float32), dst.astype(np.float32), h_true, shape
+
+
+def real_pairs(rng, per_image, strengths):
+    sift = cv2.SIFT_create(nfeatures=1500)
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    names = ["astronaut", "camera", "coffee", "chelsea", "rocket", "brick"]
+    pairs = []
+    for name in names:
+        img = getattr(skimage.data, name)()
+        gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+        shape = gray.shape
+        k1, d1 = sift.detectAndCompute(gray, None)
+        for i in range(per_image):
+            strength = strengths[i % len(strengths)]
+            h_true = random_homography(rng, shape, strength)
+            warped = cv2.warpPerspective(gray, h_true, (shape[1], shape[0]))
+            gain = rng.uniform(0.7, 1.3)
+            warped = np.clip(warped * gain + rng.normal(0, 4, warped.shape), 0, 255).astype(np.uint8)
+            k2, d2 = sift.detectAndCompute(warped, None)
+            good = [m for m, n in matcher.knnMatch(d1, d2, k=2) if m.distance < 0.85 * n.distance]
+            src = np.float32([k1[m.queryIdx].pt for m in good])
+            dst = np.float32([k2[m.trainIdx].pt for m in good])
+            if len(src) < 8:
+                continue
+            pairs.append((src, dst, h_true, shape, f"{name}/{strength}"))
+    return pairs
+
+
+def outlier_ratio(src, dst, h_true):
+    proj = cv2.perspectiveTransform(src[None].astype(np.float64), h_true)[0]
+    return float(np.mean(np.linalg.norm(proj - dst, axis=1) > THRESHOLD))
+
+
+def opencv(method):
+    def run(src, dst, _):
+        h, _ = cv2.findHomography(src, dst, method, THRESHOLD, maxIters=10000, confidence=0.999)
+        return h
+    return run
+
+
+_KORNIA = kornia.geometry.ransac.RANSAC("homography", inl_th=THRESHOLD, max_iter=10)
+
+
+def kornia_ransac(src, dst, _):
+    h, _ = _KORNIA(torch.from_numpy(src), torch.from_numpy(dst))
+    return h.numpy()
+
+
+_OURS = jax.jit(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v).homography)
+_OURS_BATCH = jax.jit(jax.vmap(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v).homography))
+
+
+def pad(src, dst, n):
+    valid = np.arange(n) < len(src)
+    s = np.zeros((n, 2), np.float32)
+    d = np.zeros((n, 2), np.float32)
+    s[: len(src)], d[: len(dst)] = src, dst
+    return s, d, valid
+
+
+def ours_factory(n_pad):
+    def run(src, dst, seed):
+        s, d, v = pad(src, dst, n_pad)
+        return np.asarray(jax.block_until_ready(_OURS(s, d, jax.random.key(seed), v)))
+    return run
+
+
+def timed(fn, *args):
+    t = time.perf_counter()
+    out = fn(*args)
+    return out, time.perf_counter() - t
+
+
+def evaluate(trials, n_pad, label, rows):
+    """trials: list of (src, dst, h_true, shape). Prints one line per method."""
+    methods = {"ours": ours_factory(n_pad), "cv RANSAC": opencv(cv2.RANSAC),
+               "cv MAGSAC": opencv(cv2.USAC_MAGSAC), "cv ACCURATE": opencv(cv2.USAC_ACCURATE),
+               "kornia": kornia_ransac}
+    methods["ours"](*trials[0][:2], 0)  # compile
+    errors = {m: [] for m in methods}
+    times = {m: [] for m in methods}
+    for i, (src, dst, h_true, shape) in enumerate(trials):
+        for m, fn in methods.items():  # interleaved
+            h, t = timed(fn, src, dst, i)
+            errors[m].append(corner_error(h, h_true, shape))
+            times[m].append(t)
+    # batched: pad every trial to n_pad, BATCH at a time
+    padded = [pad(s, d, n_pad) for s, d, _, _ in trials]
+    reps = max(1, -(-BATCH // len(padded)))
+    padded = (padded * reps)[:BATCH]
+    s, d, v = (np.stack(x) for x in zip(*padded, strict=True))
+    keys = jax.random.split(jax.random.key(1), BATCH)
+    jax.block_until_ready(_OURS_BATCH(s, d, keys, v))
+    batch_t = []
+    for _ in range(3):
+        _, t = timed(lambda: jax.block_until_ready(_OURS_BATCH(s, d, keys, v)))
+        batch_t.append(t / BATCH)
+    cv_ms = np.median(times["cv RANSAC"]) * 1e3
+    for m in methods:
+        e = np.array(errors[m])
+        t_ms = np.median(times[m]) * 1e3
+        extra = f"  batched {np.median(batch_t) * 1e3:7.3f} ms/pair" if m == "ours" else ""
+        print(f"{label:28s} {m:12s} success {np.mean(e < 2):5.2f}  median err "
+              f"{np.median(e):8.3f} px  single {t_ms:7.3f} ms ({t_ms / cv_ms:5.2f}x cv RANSAC)"
+              + extra, flush=True)
+        rows.append((label, m, float(np.mean(e < 2)), float(np.median(e)), t_ms))
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--trials", type=int, default=20)
+    args = parser.parse_args()
+    trials = 4 if args.quick else args.trials
+    torch.set_num_threads(2)
+    print(f"jax {jax.__version__} ({jax.default_backend()}), kornia {kornia.__version__}, "
+          f"torch {torch.__version__}, OpenCV {cv2.__version__}; threshold {THRESHOLD} px")
+    rng = np.random.default_rng(0)
+    rows = []
+
+    pairs = real_pairs(rng, 2 if args.quick else 6, (0.05, 0.12, 0.2))
+    ratios = np.array([outlier_ratio(s, d, h) for s, d, h, _, _ in pairs])
+    counts = np.array([len(s) for s, *_ in pairs])
+    print(f"real: {len(pairs)} pairs, {counts.min()}-{counts.max()} matches, outlier ratio "
+          f"{ratios.min():.2f}-{ratios.max():.2f}")
+    n_pad = int(2 ** np.ceil(np.log2(counts.max())))
+    for lo, hi in ((0.0, 0.3), (0.3, 0.5), (0.5, 0.8)):
+        sel = [p[:4] for p, r in zip(pairs, ratios, strict=True) if lo <= r < hi]
+        if sel:
+            evaluate(sel, n_pad, f"real {lo:.1f}-{hi:.1f} out ({len(sel)})", rows)
+
+    settings = [(300, o, 1.0) for o in (0.1, 0.3, 0.5, 0.7, 0.8, 0.9)]
+    settings += [(100, 0.5, 1.0), (1000, 0.5, 1.0), (2000, 0.5, 1.0), (300, 0.5, 0.5),
+                 (300, 0.5, 2.0)]
+    if args.quick:
+        settings = settings[:3]
+    for n, o, noise in settings:
+        sel = [synthetic(rng, n, o, noise) for _ in range(trials)]
+        evaluate(sel, n, f"syn N={n} out={o:.1f} noise={noise}", rows)
+
+
+if __name__ == "__main__":
+    main()
