@@ -5,7 +5,8 @@ known homographies, with a gain change and noise; the matcher's own outliers (Lo
 Synthetic matches: uniform points in a 640x480 image, a random homography, Gaussian noise, uniform
 outliers. Every method sees the same matches. A trial succeeds when the mean error of the
 image rectangle's four corners is under 2 px. Times: medians per pair, one pair at a time (ours
-jitted and compiled), and ours in a vmapped batch of BATCH pairs padded to one N.
+jitted and compiled), and ours in a vmapped batch of BATCH pairs padded to one N. kornia runs on
+the first KORNIA_TRIALS trials of each setting only (it is slow).
 
     python bench/ransac.py            # full
     python bench/ransac.py --quick    # a smoke run
@@ -24,7 +25,12 @@ import torch
 
 import persp_jax as pj
 
+# float32 matches throughout; x64 on only because a vmapped float32 weighted DLT inside a loop
+# fails to trace without it (a dtype clash in the float64-widened fit, to be fixed in dlt.py)
+jax.config.update("jax_enable_x64", True)
+
 BATCH = 32
+KORNIA_TRIALS = 4  # kornia takes 0.5-1.5 s a pair here: its figures are from the first 4
 THRESHOLD = 3.0
 
 
@@ -101,7 +107,8 @@ def kornia_ransac(src, dst, _):
 
 
 _OURS = jax.jit(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v).homography)
-_OURS_BATCH = jax.jit(jax.vmap(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v).homography))
+_OURS_BATCH = jax.jit(
+    jax.vmap(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v).homography))
 
 
 def pad(src, dst, n):
@@ -135,6 +142,8 @@ def evaluate(trials, n_pad, label, rows):
     times = {m: [] for m in methods}
     for i, (src, dst, h_true, shape) in enumerate(trials):
         for m, fn in methods.items():  # interleaved
+            if m == "kornia" and i >= KORNIA_TRIALS:
+                continue
             h, t = timed(fn, src, dst, i)
             errors[m].append(corner_error(h, h_true, shape))
             times[m].append(t)
@@ -166,7 +175,7 @@ def main():
     parser.add_argument("--trials", type=int, default=20)
     args = parser.parse_args()
     trials = 4 if args.quick else args.trials
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)  # idle torch threads spinning beside XLA's slowed ours 3-5x
     print(f"jax {jax.__version__} ({jax.default_backend()}), kornia {kornia.__version__}, "
           f"torch {torch.__version__}, OpenCV {cv2.__version__}; threshold {THRESHOLD} px")
     rng = np.random.default_rng(0)
