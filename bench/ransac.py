@@ -17,7 +17,6 @@ import time
 
 import cv2
 import jax
-import jax.numpy as jnp
 import kornia
 import numpy as np
 import skimage.data
@@ -75,7 +74,8 @@ def real_pairs(rng, per_image, strengths):
             h_true = random_homography(rng, shape, strength)
             warped = cv2.warpPerspective(gray, h_true, (shape[1], shape[0]))
             gain = rng.uniform(0.7, 1.3)
-            warped = np.clip(warped * gain + rng.normal(0, 4, warped.shape), 0, 255).astype(np.uint8)
+            warped = warped * gain + rng.normal(0, 4, warped.shape)
+            warped = np.clip(warped, 0, 255).astype(np.uint8)
             k2, d2 = sift.detectAndCompute(warped, None)
             good = [m for m, n in matcher.knnMatch(d1, d2, k=2) if m.distance < 0.85 * n.distance]
             src = np.float32([k1[m.queryIdx].pt for m in good])
@@ -132,6 +132,17 @@ def timed(fn, *args):
     return out, time.perf_counter() - t
 
 
+def batched_time(trials, n_pad):
+    """Seconds per pair of ours vmapped over BATCH trials padded to n_pad (repeated to fill)."""
+    padded = [pad(s, d, n_pad) for s, d, _, _ in trials]
+    padded = (padded * -(-BATCH // len(padded)))[:BATCH]
+    s, d, v = (np.stack(x) for x in zip(*padded, strict=True))
+    keys = jax.random.split(jax.random.key(1), BATCH)
+    jax.block_until_ready(_OURS_BATCH(s, d, keys, v))
+    return [timed(lambda: jax.block_until_ready(_OURS_BATCH(s, d, keys, v)))[1] / BATCH
+            for _ in range(3)]
+
+
 def evaluate(trials, n_pad, label, rows):
     """trials: list of (src, dst, h_true, shape). Prints one line per method."""
     methods = {"ours": ours_factory(n_pad), "cv RANSAC": opencv(cv2.RANSAC),
@@ -140,24 +151,16 @@ def evaluate(trials, n_pad, label, rows):
     methods["ours"](*trials[0][:2], 0)  # compile
     errors = {m: [] for m in methods}
     times = {m: [] for m in methods}
-    for i, (src, dst, h_true, shape) in enumerate(trials):
-        for m, fn in methods.items():  # interleaved
-            if m == "kornia" and i >= KORNIA_TRIALS:
-                continue
+    # one method at a time over the trials, kornia last: torch's and OpenCV's idle worker threads
+    # slowed the XLA calls made right after theirs by 3-5x when calls were interleaved
+    for m, fn in methods.items():
+        for i, (src, dst, h_true, shape) in enumerate(trials[: KORNIA_TRIALS if m == "kornia"
+                                                              else None]):
             h, t = timed(fn, src, dst, i)
             errors[m].append(corner_error(h, h_true, shape))
             times[m].append(t)
-    # batched: pad every trial to n_pad, BATCH at a time
-    padded = [pad(s, d, n_pad) for s, d, _, _ in trials]
-    reps = max(1, -(-BATCH // len(padded)))
-    padded = (padded * reps)[:BATCH]
-    s, d, v = (np.stack(x) for x in zip(*padded, strict=True))
-    keys = jax.random.split(jax.random.key(1), BATCH)
-    jax.block_until_ready(_OURS_BATCH(s, d, keys, v))
-    batch_t = []
-    for _ in range(3):
-        _, t = timed(lambda: jax.block_until_ready(_OURS_BATCH(s, d, keys, v)))
-        batch_t.append(t / BATCH)
+        if m == "ours":
+            batch_t = batched_time(trials, n_pad)
     cv_ms = np.median(times["cv RANSAC"]) * 1e3
     for m in methods:
         e = np.array(errors[m])
@@ -175,7 +178,8 @@ def main():
     parser.add_argument("--trials", type=int, default=20)
     args = parser.parse_args()
     trials = 4 if args.quick else args.trials
-    torch.set_num_threads(1)  # idle torch threads spinning beside XLA's slowed ours 3-5x
+    torch.set_num_threads(1)  # idle torch/OpenCV threads spinning beside XLA's slowed ours 3-5x
+    cv2.setNumThreads(1)
     print(f"jax {jax.__version__} ({jax.default_backend()}), kornia {kornia.__version__}, "
           f"torch {torch.__version__}, OpenCV {cv2.__version__}; threshold {THRESHOLD} px")
     rng = np.random.default_rng(0)
