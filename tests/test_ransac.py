@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import torch
 from jax.test_util import check_grads
+from jaxtyping import TypeCheckError
 
 import persp_jax as pj
 from persp_jax import ransac
@@ -233,26 +234,31 @@ def test_check_correspondences_covers_the_degenerate_cases():
 
 
 @pytest.mark.parametrize(
-    ("kwargs", "error", "name"),
+    ("kwargs", "error", "arg", "match"),
     [
-        (dict(src=np.zeros((N, 3))), ValueError, "src"),
-        (dict(dst=np.zeros((N - 1, 2))), ValueError, "dst"),
-        (dict(src=np.zeros((2, N, 2)), dst=np.zeros((2, N, 2))), ValueError, "vmap"),
-        (dict(src=np.zeros((3, 2)), dst=np.zeros((3, 2))), ValueError, "N ≥ 4"),
-        (dict(src=np.zeros((N, 2), complex)), TypeError, "src"),
-        (dict(valid=np.ones(N)), TypeError, "valid"),
-        (dict(valid=np.ones(N - 1, bool)), ValueError, "valid"),
-        (dict(key=np.zeros(2, np.float32)), TypeError, "key"),
-        (dict(key=jax.random.split(KEY, 2)), ValueError, "key"),
-        (dict(threshold=-1.0), ValueError, "threshold"),
-        (dict(confidence=1.0), ValueError, "confidence"),
-        (dict(batch_size=0), ValueError, "batch_size"),
+        (dict(src=np.zeros((N, 3))), ValueError, "src", "src"),
+        (dict(dst=np.zeros((N - 1, 2))), ValueError, "dst", "dst"),
+        (dict(src=np.zeros((2, N, 2)), dst=np.zeros((2, N, 2))), ValueError, "src", "vmap"),
+        (dict(src=np.zeros((3, 2)), dst=np.zeros((3, 2))), ValueError, "src", "N ≥ 4"),
+        (dict(src=np.zeros((N, 2), complex)), TypeError, "src", "src"),
+        (dict(valid=np.ones(N)), TypeError, "valid", "valid"),
+        (dict(valid=np.ones(N - 1, bool)), ValueError, "valid", "valid"),
+        (dict(key=np.zeros(2, np.float32)), TypeError, "key", "key"),
+        (dict(key=jax.random.split(KEY, 2)), ValueError, "key", "key"),
+        (dict(threshold=-1.0), ValueError, "threshold", "threshold"),
+        (dict(confidence=1.0), ValueError, "confidence", "confidence"),
+        (dict(batch_size=0), ValueError, "batch_size", "batch_size"),
     ],
 )
-def test_bad_arguments_raise_naming_them(kwargs, error, name):
+def test_bad_arguments_raise_naming_them(kwargs, error, arg, match):
     args = dict(src=np.zeros((N, 2)), dst=np.zeros((N, 2)), key=KEY) | kwargs
-    with pytest.raises(error, match=name):
+    # under jaxtyping's runtime checking its own TypeCheckError, naming the argument, comes first
+    with pytest.raises((error, TypeCheckError)) as info:
         pj.ransac_homography(args.pop("src"), args.pop("dst"), args.pop("key"), **args)
+    if isinstance(info.value, TypeCheckError):
+        assert f"parameter '{arg}'" in str(info.value) or f"parameter {arg}=" in str(info.value)
+    else:
+        assert match in str(info.value)
 
 
 # ------------------------------------------------------------------------------ references
