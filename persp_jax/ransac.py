@@ -43,7 +43,8 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    pairs runs until its slowest pair stops, each pair keeping the result it had when it stopped.
 6. **The final estimate** is recomputed outside the search loop from the best sample's four
    matches, by the same σ-consensus++ iterations: so it is a differentiable function of the
-   matches (the choice of the sample is piecewise constant; everything after it is smooth), and
+   matches (the choice of the sample is piecewise constant; everything after it is smooth but
+   for the weights' kink at `r = 3.64·threshold`), and
    its gradient, through the soft weights of the final weighted DLT, is finite.
 
 Bad input never raises inside `jit`: NaN/Inf matches are treated as invalid (dropped, with zero
