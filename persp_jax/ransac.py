@@ -44,8 +44,8 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
 6. **The final estimate** is recomputed outside the search loop from the best sample's four
    matches, by the same σ-consensus++ iterations: so it is a differentiable function of the
    matches (the choice of the sample is piecewise constant; everything after it is smooth but
-   for the weights' kink at `r = 3.64·threshold`), and
-   its gradient, through the soft weights of the final weighted DLT, is finite.
+   for the weights' kink at `r = 3.64·threshold`), and its gradient, through the soft weights of
+   the final weighted DLT, is finite.
 
 Bad input never raises inside `jit`: NaN/Inf matches are treated as invalid (dropped, with zero
 gradient); fewer than 4 valid matches, all samples degenerate (identical or collinear matches),
