@@ -23,6 +23,8 @@ if TYPE_CHECKING:  # the public names; at run time each is imported on first use
     from .pyramid import default_levels as default_levels
     from .pyramid import gaussian_pyramid as gaussian_pyramid
     from .pyramid import pyr_down as pyr_down
+    from .ransac import RansacResult as RansacResult
+    from .ransac import ransac_homography as ransac_homography
     from .refine import RefineResult as RefineResult
     from .refine import refine_corners as refine_corners
     from .sampling import sample as sample
@@ -45,6 +47,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "NormalEquationsLevenbergMarquardt",
+    "RansacResult",
     "RefineResult",
     "adjugate",
     "check_correspondences",
@@ -61,6 +64,7 @@ __all__ = [
     "pyr_down",
     "quad_to_quad",
     "quad_to_square",
+    "ransac_homography",
     "rectify",
     "refine_corners",
     "sample",
