@@ -1,0 +1,88 @@
+site_name: persp_jax
+site_description: >-
+  Differentiable perspective transforms in JAX: closed-form 4-point homographies, image warping
+  and photometric corner refinement.
+repo_name: persp_jax
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - search.suggest
+  palette:
+    - scheme: default
+      primary: indigo
+      accent: indigo
+
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Conventions: conventions.md
+  - The paper: paper.md
+  - How the refinement works: refinement.md
+  - Command line: cli.md
+  - Benchmarks: benchmarks.md
+  # One line per notebook: docs/notebooks is a link to the repository's notebooks/ folder, so a
+  # new notebook needs only its line here (tests/test_docs.py checks that each one has it).
+  - Notebooks:
+      - The paper, worked: notebooks/01_paper_worked.ipynb
+      - Differentiable warping: notebooks/02_differentiable_warping.ipynb
+      - Corner refinement: notebooks/03_corner_refinement.ipynb
+      - Training a homography layer: notebooks/04_homography_layer_training.ipynb
+  # One `::: persp_jax.NAME` entry per public name (tests/test_docs.py checks them).
+  - API reference:
+      - Homographies: api/homographies.md
+      - Images: api/images.md
+      - Refinement: api/refinement.md
+
+hooks:
+  - docs/hooks/figures.py
+
+plugins:
+  - search
+  - mkdocs-jupyter:
+      execute: false
+      include_source: true
+      ignore_h1_titles: true
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [.]
+          options:
+            extensions:
+              - docs/hooks/griffe_lists.py
+            docstring_style: null
+            show_root_heading: true
+            show_root_full_path: true
+            show_source: false
+            show_signature_annotations: true
+            separate_signature: true
+            line_length: 100
+            members_order: source
+            show_if_no_docstring: false
+            filters: ["!^_"]
+            heading_level: 2
+
+markdown_extensions:
+  - admonition
+  - attr_list
+  - md_in_html
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.details
+  - pymdownx.superfences
+  - pymdownx.highlight
+  - pymdownx.inlinehilite
+  - pymdownx.snippets:
+      base_path: [.]
+      check_paths: true
+  - pymdownx.arithmatex:
+      generic: true
+
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
