@@ -9,9 +9,11 @@ theme:
   name: material
   features:
     - navigation.sections
+    - navigation.indexes
     - navigation.top
     - content.code.copy
     - search.suggest
+  font: false  # the system's fonts: the site loads nothing from other servers
   palette:
     - scheme: default
       primary: indigo
@@ -34,12 +36,17 @@ nav:
       - Training a homography layer: notebooks/04_homography_layer_training.ipynb
   # One `::: persp_jax.NAME` entry per public name (tests/test_docs.py checks them).
   - API reference:
+      - api/index.md
       - Homographies: api/homographies.md
       - Images: api/images.md
       - Refinement: api/refinement.md
 
 hooks:
-  - docs/hooks/figures.py
+  - docs/hooks/cli_help.py
+
+exclude_docs: |
+  /hooks/
+  /scripts/
 
 plugins:
   - search
@@ -53,7 +60,7 @@ plugins:
           paths: [.]
           options:
             extensions:
-              - docs/hooks/griffe_lists.py
+              - docs/hooks/griffe_docs.py
             docstring_style: null
             show_root_heading: true
             show_root_full_path: true
@@ -80,9 +87,6 @@ markdown_extensions:
   - pymdownx.snippets:
       base_path: [.]
       check_paths: true
-  - pymdownx.arithmatex:
-      generic: true
 
-extra_javascript:
-  - javascripts/mathjax.js
-  - https://cdn.jsdelivr.net/npm/mathjax@3/es5/tex-mml-chtml.js
+extra_css:
+  - stylesheets/extra.css
