@@ -19,7 +19,7 @@ _MARKER = re.compile(r"<!-- persp-jax ((?:[\w-]+ )*)--help -->")
 
 
 def _help(args: str) -> str:
-    env = dict(os.environ, COLUMNS="100",
+    env = dict(os.environ, COLUMNS="90",
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     proc = subprocess.run([sys.executable, "-m", "persp_jax.cli", *args.split(), "--help"],
                           capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
