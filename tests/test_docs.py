@@ -73,12 +73,14 @@ def test_figures_are_up_to_date(capsys):
     make_figures = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(make_figures)
     assert make_figures.main(["--check"]) == 0, capsys.readouterr().err
-    for name in make_figures.figures():
-        assert (DOCS / "assets" / "figures" / name).is_file()
-    # and every figure a page shows exists
+    shown = set()
     for page in DOCS.rglob("*.md"):
         for target in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", page.read_text(encoding="utf-8")):
             assert (page.parent / target).is_file(), f"{page.name}: no file {target}"
+            shown.add((page.parent / target).resolve())
+    for name in make_figures.figures():
+        path = DOCS / "assets" / "figures" / name
+        assert path.is_file() and path.resolve() in shown, f"{name}: written but on no page"
 
 
 def test_pages_speak_of_the_product_alone():
