@@ -2,7 +2,6 @@ site_name: persp_jax
 site_description: >-
   Differentiable perspective transforms in JAX: closed-form 4-point homographies, image warping
   and photometric corner refinement.
-repo_name: persp_jax
 strict: true
 
 theme:
