@@ -1,13 +1,18 @@
 """The documentation site (`mkdocs.yml`, `docs/`): every public name has an API entry, every
-notebook and API page is in the navigation, the figures are up to date, and the pages speak of
-the product alone. The site itself is built by `mkdocs build --strict` (CI), which fails on
-broken links and missing references.
+notebook and API page is in the navigation, the figures are up to date, the pages speak of the
+product alone, and the site builds with `mkdocs build --strict` (no broken link, no missing
+reference) with every public name rendered.
 """
 
 from __future__ import annotations
 
+import os
 import re
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 import persp_jax
 
@@ -91,3 +96,20 @@ def test_pages_speak_of_the_product_alone():
             if forbidden.search(line):
                 found.append(f"{page.relative_to(ROOT)}:{n}: {line.strip()}")
     assert not found, "\n".join(found)
+
+
+def test_site_builds_strict(tmp_path):
+    pytest.importorskip("mkdocs", reason='the docs extra: pip install -e ".[docs]"')
+    site = tmp_path / "site"
+    env = dict(os.environ, NO_MKDOCS_2_WARNING="1",
+               PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
+    proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir",
+                           str(site)], cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    # every public name rendered (mkdocstrings found it), where its entry is
+    for target, page in api_entries().items():
+        html = (site / "api" / Path(page).stem / "index.html").read_text(encoding="utf-8")
+        assert f'id="{target}"' in html, f"{target} not rendered on api/{page}"
+    for notebook in (ROOT / "notebooks").glob("*.ipynb"):
+        assert (site / "notebooks" / notebook.stem / "index.html").is_file(), notebook.name
