@@ -83,7 +83,7 @@ def test_figures_are_up_to_date(capsys):
         for target in re.findall(r"!\[[^\]]*\]\(([^)\s]+)\)", page.read_text(encoding="utf-8")):
             assert (page.parent / target).is_file(), f"{page.name}: no file {target}"
             shown.add((page.parent / target).resolve())
-    for name in make_figures.figures():
+    for name in make_figures.sources():
         path = DOCS / "assets" / "figures" / name
         assert path.is_file() and path.resolve() in shown, f"{name}: written but on no page"
 

@@ -11,6 +11,8 @@ needs no JAX computation:
   script after re-executing a notebook);
 - the basin of convergence against OpenCV's ECC, drawn with matplotlib from the convergence table
   of `bench/RESULTS.md` (rerun the script after re-running `bench/refine.py`).
+
+A figure is rewritten only when what it is made from has changed.
 """
 
 from __future__ import annotations
@@ -68,14 +70,24 @@ def convergence_table() -> list[dict]:
     return rows
 
 
-def basin_figure() -> bytes:
-    """Convergence rate against the start's noise σ, persp_jax and ECC, clean images."""
+BASIN = "basin_of_convergence.png"
+
+
+def basin_source() -> str:
+    """What the basin figure is drawn from: the clean rows of the convergence table, as JSON."""
+    return json.dumps([r for r in convergence_table() if r["variant"] == "clean"])
+
+
+def basin_figure(source: str) -> bytes:
+    """Convergence rate against the start's noise σ, persp_jax and ECC, clean images. `source`
+    goes into the PNG's `Source` text field, so that `--check` compares data, not pixels (which
+    differ between matplotlib versions)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [r for r in convergence_table() if r["variant"] == "clean"]
+    rows = json.loads(source)
     sizes = sorted({r["size"] for r in rows})
     fig, axs = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.4), sharey=True,
                             squeeze=False)
@@ -94,41 +106,53 @@ def basin_figure() -> bytes:
                  fontsize=10)
     fig.tight_layout()
     buf = io.BytesIO()
-    # no metadata: the same table gives the same bytes
-    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None})
+    fig.savefig(buf, format="png", dpi=110, metadata={"Software": None, "Source": source})
     plt.close(fig)
     return buf.getvalue()
 
 
-def figures() -> dict[str, bytes]:
-    """File name -> contents, for every figure."""
-    out = {}
+def sources() -> dict[str, bytes | str]:
+    """File name -> what the figure is made from: a notebook figure's own bytes, the basin
+    figure's data."""
+    out: dict[str, bytes | str] = {}
     for name, (notebook, heading) in NOTEBOOK_FIGURES.items():
         data, ext = notebook_figure(notebook, heading)
         out[f"{name}.{ext}"] = data
-    out["basin_of_convergence.png"] = basin_figure()
+    out[BASIN] = basin_source()
     return out
+
+
+def committed_source(name: str) -> bytes | str | None:
+    """What the committed figure `name` was made from, or None if there is none."""
+    path = OUT / name
+    if not path.is_file():
+        return None
+    if name == BASIN:
+        from PIL import Image
+
+        with Image.open(path) as image:
+            return image.text.get("Source")
+    return path.read_bytes()
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true",
-                        help="only report figures that differ from what would be written")
+                        help="only report figures whose sources changed since they were written")
     args = parser.parse_args(argv)
-    stale = []
-    for name, data in figures().items():
-        path = OUT / name
-        if path.exists() and path.read_bytes() == data:
-            continue
-        stale.append(name)
-        if not args.check:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(data)
-    if args.check and stale:
-        print(f"out of date: {', '.join(stale)}; run python docs/scripts/make_figures.py",
-              file=sys.stderr)
-        return 1
-    print(f"{'stale' if args.check else 'written'}: {', '.join(stale) or 'none'}")
+    stale = [name for name, source in sources().items() if committed_source(name) != source]
+    if args.check:
+        if stale:
+            print(f"out of date: {', '.join(stale)}; run python docs/scripts/make_figures.py",
+                  file=sys.stderr)
+            return 1
+        print("all figures up to date")
+        return 0
+    OUT.mkdir(parents=True, exist_ok=True)
+    for name, source in sources().items():
+        if name in stale:
+            (OUT / name).write_bytes(basin_figure(source) if name == BASIN else source)
+    print(f"written: {', '.join(stale) or 'none (all up to date)'}")
     return 0
 
 
