@@ -6,6 +6,7 @@ reference) with every public name rendered.
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import subprocess
@@ -71,8 +72,6 @@ def test_docs_notebooks_is_the_notebooks_folder():
 
 
 def test_figures_are_up_to_date(capsys):
-    import importlib.util
-
     spec = importlib.util.spec_from_file_location("make_figures",
                                                   DOCS / "scripts" / "make_figures.py")
     make_figures = importlib.util.module_from_spec(spec)
@@ -113,3 +112,15 @@ def test_site_builds_strict(tmp_path):
         assert f'id="{target}"' in html, f"{target} not rendered on api/{page}"
     for notebook in (ROOT / "notebooks").glob("*.ipynb"):
         assert (site / "notebooks" / notebook.stem / "index.html").is_file(), notebook.name
+
+
+def test_docstring_lists_are_loosened():
+    pytest.importorskip("griffe", reason='the docs extra: pip install -e ".[docs]"')
+    spec = importlib.util.spec_from_file_location("griffe_docs", DOCS / "hooks" / "griffe_docs.py")
+    griffe_docs = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(griffe_docs)
+    text = ("**Arguments:**\n- `a`: one,\n  two.\n- `b`.\n**Returns:** x.\n\n```\n- kept\n```\n"
+            "- `c`.")
+    assert griffe_docs.loosen_lists(text) == (
+        "**Arguments:**\n\n- `a`: one,\n  two.\n- `b`.\n\n**Returns:** x.\n\n```\n- kept\n```\n\n"
+        "- `c`.")

@@ -1,8 +1,10 @@
 """A griffe extension for the API reference, loaded by mkdocstrings (`extensions:` in `mkdocs.yml`).
 
 - Lists in the docstrings render as lists. The docstrings write a list straight under its
-  lead-in line (`**Arguments:**` then `- ...`), as plain text reads best; Python-Markdown starts
-  a list only after a blank line. This inserts that blank line (outside code fences).
+  lead-in line (`**Arguments:**` then `- ...`), and may go on with an unindented paragraph
+  straight after it, as plain text reads best; Python-Markdown starts a list only after a blank
+  line, and would take that paragraph into the last item. This inserts the blank lines (outside
+  code fences).
 - A parameter whose default is a private module constant (`max_steps=_DEFAULT_MAX_STEPS`) shows
   the constant's value, which is what a reader wants to know.
 """
@@ -31,8 +33,12 @@ def loosen_lists(text: str) -> str:
                 in_list = True
             elif not line.strip():
                 pass
-            elif not line.startswith((" ", "\t")) and out and not out[-1].strip():
-                in_list = False  # an unindented paragraph after a blank line ends the list
+            elif not line.startswith((" ", "\t")) and in_list:
+                # an unindented line ends the list (its items' own lines are indented), e.g.
+                # `**Returns:**` straight after the last argument
+                if out and out[-1].strip():
+                    out.append("")
+                in_list = False
         out.append(line)
     return "\n".join(out)
 
