@@ -112,6 +112,15 @@ def test_site_builds_strict(tmp_path):
         assert f'id="{target}"' in html, f"{target} not rendered on api/{page}"
     for notebook in (ROOT / "notebooks").glob("*.ipynb"):
         assert (site / "notebooks" / notebook.stem / "index.html").is_file(), notebook.name
+    # the rendered text (docstrings, notebooks, bench/RESULTS.md included) names no internal file
+    internal = re.compile(r"shared/|DESIGN\.md|design notes?", re.I)
+    found = []
+    for page in site.rglob("*.html"):
+        text = re.sub(r"<(style|script)\b.*?</\1>|<[^>]+>", " ",
+                      page.read_text(encoding="utf-8"), flags=re.S)
+        found += [f"{page.relative_to(site)}: ...{text[max(m.start() - 60, 0):m.end() + 20]}..."
+                  for m in internal.finditer(text)]
+    assert not found, "\n".join(found)
 
 
 def test_docstring_lists_are_loosened():
