@@ -11,6 +11,12 @@ from .dlt import homography_from_points as homography_from_points
 from .levenberg_marquardt import (
     NormalEquationsLevenbergMarquardt as NormalEquationsLevenbergMarquardt,
 )
+from .losses import SSD as SSD
+from .losses import ZNCC as ZNCC
+from .losses import AbstractLoss as AbstractLoss
+from .losses import AbstractRobust as AbstractRobust
+from .losses import Charbonnier as Charbonnier
+from .losses import Huber as Huber
 from .losses import photometric_residuals as photometric_residuals
 from .pyramid import default_levels as default_levels
 from .pyramid import gaussian_pyramid as gaussian_pyramid
@@ -36,6 +42,12 @@ from .warp import warp_perspective as warp_perspective
 __version__ = "0.1.0"
 
 __all__ = [
+    "SSD",
+    "ZNCC",
+    "AbstractLoss",
+    "AbstractRobust",
+    "Charbonnier",
+    "Huber",
     "NormalEquationsLevenbergMarquardt",
     "RefineResult",
     "adjugate",

@@ -25,9 +25,8 @@ homography's `9 × 8` Jacobian), and answers every tangent with a matrix-vector 
 JAX's own linearisation each application of the linearisation (optimistix's solvers apply it many
 times per step) re-ran the per-pixel tangent arithmetic of the warp, the sampling and the loss,
 and it closed over a dozen per-pixel intermediates carried through the solver's loop; the dense
-matrix makes each application a small matmul (20 steps at the finest level of a 128-px template:
-290 -> 40 ms). Tangents of the data (template, image, mask: the implicit adjoint's) go through
-the plain residual's JVP, only when they are non-zero.
+matrix makes each application a small matmul. Tangents of the data (template, image, mask: the
+implicit adjoint's) go through the plain residual's JVP, only when they are non-zero.
 
 The default solver (`levenberg_marquardt.NormalEquationsLevenbergMarquardt`) does not linearise
 at all: it takes `normal_equations`, the residuals with `JᵀJ` and `Jᵀr` from that same matrix,
@@ -38,10 +37,14 @@ are blurred on the template's grid before the loss, and their derivatives with t
 
 Speed on XLA:CPU (`_xla.py`): the template's own statistics are computed once per level
 (`level_data`), the per-pixel samples, geometry and per-residual coefficients are materialised
-once each, and the loss's sums read their operand through `before_reduction`. Together (with the
-tests' float64 agreement unchanged) one Jacobian of a 128-px template went from 1.9 to 1.1 ms;
-its normal equations, formed in `y`'s 8 coordinates rather than through H's 9 entries, now take
-0.73-0.92 ms (run to run).
+once each, and the loss's sums read their operand through `before_reduction`; the normal
+equations are formed in `y`'s 8 coordinates rather than through H's 9 entries.
+
+The loss is an object (`losses.AbstractLoss`), a field of `LevelResidual`, as are the sampler's
+settings (`mode`, `padding`): the plain residual and the Jacobian read them from there. The
+closed form above holds for the built-in losses (`losses.PixelLoss`: per pixel given a few sums);
+any other loss gets its Jacobian by forward-mode autodiff of the plain residual, one tangent per
+corner coordinate (`jax.jacfwd`), and `__call__` is then the plain residual.
 """
 
 from __future__ import annotations
@@ -56,15 +59,11 @@ import jax.numpy as jnp
 from jax import Array
 from jax.custom_derivatives import SymbolicZero
 
+from ._checks import check_choice
 from ._xla import before_reduction, materialised
-from .losses import (
-    pixel_residuals,
-    residual_statistics,
-    statistics_use_values,
-    template_statistics,
-)
+from .losses import AbstractLoss, PixelLoss, template_statistics
 from .pyramid import blur_axes, from_level, to_level
-from .sampling import sample, sample_with_gradient
+from .sampling import MODES, PADDINGS, Mode, Padding, sample, sample_with_gradient
 from .synthesis import quad_to_quad, transform_points
 from .warp import template_corners
 
@@ -89,7 +88,7 @@ class LevelData(eqx.Module):
     - `grid`: where those pixels are, in level-0 template pixels, `(N, 2)`.
     - `image`: this level's image, `(H_l, W_l, C)`.
     - `template_stats`: `losses.template_statistics(template, mask)`, computed once per level
-      (`level_data`) rather than at every residual evaluation.
+      (`level_data`) rather than at every residual evaluation (used by the built-in losses).
     """
 
     template: Array
@@ -105,8 +104,13 @@ def level_data(template: Array, mask: Array, grid: Array, image: Array) -> Level
 
 
 class LevelResidual(eqx.Module):
-    """`fn(y, data) -> residuals` for `optimistix.least_squares`, with the static options; `y`
-    are the corners in level-`level` pixels.
+    """`fn(y, data) -> residuals` for `optimistix.least_squares`, with the options; `y` are the
+    corners in level-`level` pixels.
+
+    `loss`: a `losses.AbstractLoss`. `mode`, `padding`: how the image is sampled
+    (`sampling.sample`'s options; the padding one of `"zeros"`, `"border"`, `"reflection"`). The
+    default `"border"` keeps values and derivatives continuous at the image's border, where the
+    validity ramp, not the padding, takes the samples out of the loss.
 
     `warped` also gives the per-pixel validity (for the coverage of the template in the image).
 
@@ -123,10 +127,32 @@ class LevelResidual(eqx.Module):
     level: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
     width: int = eqx.field(static=True)
-    loss: str = eqx.field(static=True)
-    robust: str | None = eqx.field(static=True)
-    robust_scale: float = eqx.field(static=True)
+    loss: AbstractLoss
     blur_grid: tuple[int, int] | None = eqx.field(static=True, default=None)
+    mode: Mode = eqx.field(static=True, default="bilinear")
+    padding: Padding = eqx.field(static=True, default="border")
+
+    def __check_init__(self):
+        if not isinstance(self.loss, AbstractLoss):
+            raise TypeError(f"`loss` must be a persp_jax.AbstractLoss, got {self.loss!r}")
+        check_choice(self.mode, "mode", MODES)
+        # `sample_with_gradient`'s paddings
+        check_choice(self.padding, "padding", PADDINGS[:3])
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """The `(h, w)` of this level's template: `pyramid.pyr_down`'s `(n + 1) // 2` per level."""
+        height, width = self.height, self.width
+        for _ in range(self.level):
+            height, width = (height + 1) // 2, (width + 1) // 2
+        return height, width
+
+    def positions(self, homography: Array, data: LevelData) -> tuple[Array, Array]:
+        """Where the template pixels land, in this level's pixels `(N, 2)`, and whether they have
+        an image (`transform_points`' flag) `(N,)`: the one perspective divide, which the
+        Jacobian differentiates too."""
+        points, finite = transform_points(homography, data.grid, return_valid=True)
+        return to_level(points, self.level), finite
 
     def homography(self, y: Array) -> Array:
         """The `3 × 3` homography from the level-0 template frame to level-0 image pixels."""
@@ -154,25 +180,36 @@ class LevelResidual(eqx.Module):
         `y` are the corners in this level's pixels (`pyramid.to_level` of the level-0 corners):
         so the Jacobian's scale, and the solver's tolerances on `y`, are those of the level.
         """
-        points, finite = transform_points(self.homography(y), data.grid, return_valid=True)
-        x, y_pos = to_level(points, self.level).T
-        values, _ = sample(data.image, x, y_pos, padding="border")
+        positions, finite = self.positions(self.homography(y), data)
+        x, y_pos = positions.T
+        values, _ = sample(data.image, x, y_pos, mode=self.mode, padding=self.padding)
         return self.smoothed(values), self.validity(x, y_pos, finite, data)
 
     def __call__(self, y: Array, data: LevelData) -> Array:
-        """The residuals `(N·C,)`, differentiable w.r.t. `y` through the dense Jacobian."""
-        return _residual_with_jacobian(self, y, data)
+        """The residuals `(M,)`, differentiable w.r.t. `y` through the dense Jacobian (the
+        built-in losses), or by JAX's own rules (any other)."""
+        if isinstance(self.loss, PixelLoss):
+            return _residual_with_jacobian(self, y, data)
+        return self.plain(y, data)
 
     def plain(self, y: Array, data: LevelData) -> Array:
         """The residuals `(N·C,)`, differentiated by JAX's own rules."""
         return self.residuals(*self.warped(y, data), data)
 
     def residuals(self, values: Array, valid: Array, data: LevelData) -> Array:
-        """The residuals `(N·C,)` of the image values `values` `(N, C)` with validity `valid`."""
-        stats = residual_statistics(data.template, values, data.mask, valid, loss=self.loss)
-        return pixel_residuals(data.template, values, data.mask, valid, stats,
-                               data.template_stats, loss=self.loss, robust=self.robust,
-                               robust_scale=self.robust_scale)
+        """The residuals `(M,)` of the image values `values` `(N, C)` with validity `valid`: the
+        loss's, on this level's `(h, w)` grid."""
+        if isinstance(self.loss, PixelLoss):
+            stats = self.loss.statistics(data.template, values, data.mask, valid)
+            return self.loss.pixel_residuals(data.template, values, data.mask, valid, stats,
+                                             data.template_stats)
+        shape = self.grid_shape
+        if data.mask.size != shape[0] * shape[1]:
+            raise ValueError(f"the level-{self.level} data have {data.mask.size} template pixels, "
+                             f"not the {shape} of a {(self.height, self.width)} template")
+        r = self.loss.residuals(data.template.reshape(*shape, -1), values.reshape(*shape, -1),
+                                data.mask.reshape(shape), valid.reshape(shape))
+        return jnp.reshape(r, -1)
 
     def value_and_jacobian(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The residuals `(M,)` and their Jacobian w.r.t. the flattened `y`, transposed: `(8, M)`
@@ -180,6 +217,12 @@ class LevelResidual(eqx.Module):
         transpose)."""
         r, jacobian = self._linearisation(y, data)
         return r, jacobian()
+
+    def _generic_linearisation(self, y: Array, data: LevelData
+                               ) -> tuple[Array, Callable[[], Array]]:
+        """`_linearisation` for any loss: forward mode through the plain residual."""
+        r = self.plain(y, data)
+        return r, lambda: jax.jacfwd(self.plain)(y, data).reshape(r.size, y.size).T
 
     def normal_equations(self, y: Array, data: LevelData,
                          needed: Callable[[Array], Array] | None = None
@@ -220,23 +263,27 @@ class LevelResidual(eqx.Module):
           the validity's part is only formed where some template pixel lands in the image's
           border ramp (`inside_ramp` false: a `lax.cond`, which under a batched `jax.vmap`
           that steps in lockstep computes both branches);
-        - the loss is per pixel given its few sums (`residual_statistics`), whose own
+        - the loss is per pixel given its few sums (`PixelLoss.statistics`), whose own
           derivatives are a reverse pass each.
 
         The 8 rows are then elementwise products and one small matmul: no per-column pass of the
         sampling or the loss. Formed in `y`'s 8 coordinates directly rather than through the
         homography's 9 entries, which cost an `(8 × 9) · (9 × M)` product more.
         """
+        if not isinstance(self.loss, PixelLoss):
+            return self._generic_linearisation(y, data)
         homography = self.homography(y)
         # materialised: XLA:CPU would otherwise fuse the tail of its computation into every
         # element of the (8, N) rows that broadcast it
         d_h = materialised(jax.jacfwd(self.homography)(y).reshape(3, 3, y.size))
-        points, finite = transform_points(homography, data.grid, return_valid=True)
+        # level pixels per unit of H·g, `2⁻ˡ / w`, as the plain residual divides (by 1 where a
+        # point has no image): its x's derivative w.r.t. H₀₂
+        (positions, finite), (d_positions, _) = jax.jvp(
+            lambda h: self.positions(h, data), (homography,),
+            (jnp.zeros_like(homography).at[0, 2].set(1.0),))
+        per_w = d_positions[:, 0]
         u, v = data.grid[:, 0], data.grid[:, 1]
-        # the perspective divide of `transform_points`: by `w` where finite, by 1 elsewhere
-        w = jnp.where(finite, homography[2, 0] * u + homography[2, 1] * v + homography[2, 2], 1.0)
-        x0, y0 = (jnp.where(finite, p, 0.0) for p in points.T)
-        per_w = 0.5 ** self.level / w  # level pixels per unit of H·g
+        x0, y0 = (jnp.where(finite, p, 0.0) for p in from_level(positions, self.level).T)
 
         # the per-pixel geometry as one buffer: XLA:CPU otherwise recomputes it (the perspective
         # divide included) for each of the 8 rows of every consumer
@@ -246,8 +293,10 @@ class LevelResidual(eqx.Module):
         def row_along_y(i):  # ∂(Hᵢ·g)/∂y / w, (8, N)
             return sum(d_h[i, j][:, None] * g_per_w[j] for j in range(3))
 
-        x, y_pos = to_level(points, self.level).T
-        values, d_values_x, d_values_y = sample_with_gradient(data.image, x, y_pos)
+        x, y_pos = positions.T
+        values, d_values_x, d_values_y = sample_with_gradient(data.image, x, y_pos,
+                                                              mode=self.mode,
+                                                              padding=self.padding)
         valid = self.validity(x, y_pos, finite, data)
         # every per-pixel sample as one buffer too: else the sampling (its gathers included) is
         # recomputed inside each consumer
@@ -270,14 +319,11 @@ class LevelResidual(eqx.Module):
                            precision=jax.lax.Precision.HIGHEST)
             return d.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9) @ d_h.reshape(9, -1)
 
-        pixel = functools.partial(pixel_residuals, template_stats=data.template_stats,
-                                  loss=self.loss, robust=self.robust,
-                                  robust_scale=self.robust_scale)
+        pixel = functools.partial(self.loss.pixel_residuals, template_stats=data.template_stats)
         # the sums of the (smoothed) values, and their gradients w.r.t. every raw value and
         # validity: (P, N, C), (P, N)
         stats, vjp_stats = jax.vjp(
-            lambda v, m: residual_statistics(data.template, self.smoothed(v), data.mask, m,
-                                             loss=self.loss),
+            lambda v, m: self.loss.statistics(data.template, self.smoothed(v), data.mask, m),
             values, valid)
         flat_stats, unravel = jax.flatten_util.ravel_pytree(stats)
         basis = jnp.eye(flat_stats.size, dtype=flat_stats.dtype)
@@ -296,7 +342,7 @@ class LevelResidual(eqx.Module):
                 lambda s: pixel(data.template, smoothed_values, data.mask, valid, s), stats)[1]
             through_stats = jax.vmap(lambda e: lin_stats(unravel(e)))(basis)
             # the per-residual coefficients as a buffer too: else XLA:CPU fuses their per-pixel
-            # computation (the loss's derivative) into each of the 8 rows below (2-5x slower)
+            # computation (the loss's derivative) into each of the 8 rows below
             coefficients = materialised(jnp.concatenate([by_value[None], by_valid[None],
                                                          through_stats]))
             by_value, by_valid, through_stats = (coefficients[0], coefficients[1],
@@ -311,7 +357,7 @@ class LevelResidual(eqx.Module):
             # ∂r/∂y through the values, (8, M): pixel-major residuals; the blur (if any) is
             # linear, so it applies to the values' derivatives as to the values
             jac = by_value * self.smoothed(along_y(d_values_x, d_values_y)).reshape(8, -1)
-            if not statistics_use_values(self.loss):
+            if not self.loss.uses_values:
                 return jac
             # ... and through the sums' dependence on them
             d_stats = sums_along_y(*(jnp.sum(g_values * d, axis=-1)
@@ -335,7 +381,7 @@ class LevelResidual(eqx.Module):
                     + jnp.matmul(d_stats.T, through_stats, precision=jax.lax.Precision.HIGHEST))
 
         # The validity is 1, and its derivative 0, wherever the warped template lies wholly
-        # inside the image's ramp: that part is skipped then (a third of a Jacobian's time)
+        # inside the image's ramp: that part is skipped then
         return r, jacobian
 
     def inside_ramp(self, homography: Array, data: LevelData) -> Array:

@@ -1,10 +1,12 @@
-"""Photometric losses for corner refinement, written as least-squares residual vectors.
+"""Photometric losses for corner refinement: objects that turn template and image values into a
+least-squares residual vector.
 
-Every loss here compares template values `t` with the image values `v` sampled where the template
-pixels land, pixel by pixel, under per-pixel weights `m_i = mask_i · valid_i` in `[0, 1]` (the
-template mask times a smooth validity ramp that is 0 for samples outside the image). It returns
-residuals `r` whose sum of squares is `K` times the loss, `K = Σ mask_i²` (the template's own
-weight), so that a least-squares solver (Levenberg–Marquardt) can use them directly:
+A loss is an `AbstractLoss` (an `equinox.Module`). It compares the template values `t` with the
+image values `v` sampled where the template pixels land, under per-pixel weights
+`m_i = mask_i · valid_i` in `[0, 1]` (the template mask times a smooth validity ramp that is 0 for
+samples outside the image), and returns residuals `r` whose sum of squares is `K` times the loss,
+`K = max(Σ mask_i², 1)` (the template's own weight), so that a least-squares solver
+(Levenberg–Marquardt) can use them directly. The built-in losses are
 
     loss = Σ r² / K = Σ_i m_i² ψ(e_i)² / max(Σ_i m_i², 1) / C
 
@@ -14,33 +16,45 @@ and `Σ r²` grows with the template's size as a Gauss–Newton solver expects. 
 weight inside the image means a warp cannot lower the loss by pushing pixels out of the image, and
 the `max(·, 1)` keeps a template wholly outside finite (residuals 0).
 
-- `loss="ssd"`: `e = (v - t) / σ_t` (sum of squared differences; `σ_t` is the template's
-  standard deviation under its mask, a constant).
-- `loss="zncc"`: `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t`, weighted means and standard deviations per
-  channel; then `loss = 2 (1 - ZNCC)`. Invariant to a gain and bias change of the image, as
-  OpenCV's ECC criterion.
-- `robust=None | "charbonnier" | "huber"`: `ψ` turns the squared error into a robust penalty
-  `2ρ(e)` (`ψ(e) = sign(e) sqrt(2ρ(e))`), linear rather than quadratic beyond the scale `ε`, so
-  occluded pixels pull far less; `ε = robust_scale` (errors are in units of σ).
-  Charbonnier, `ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`, is smooth everywhere; Huber is `e²/2` inside
-  `ε`, `ε(|e| - ε/2)` outside.
+- `SSD()` (alias `"ssd"`): `e = (v - t) / σ_t` (sum of squared differences; `σ_t` is the
+  template's standard deviation under its mask, a constant).
+- `ZNCC()` (alias `"zncc"`): `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t`, weighted means and standard
+  deviations per channel; then `loss = 2 (1 - ZNCC)`. Invariant to a gain and bias change of the
+  image, as OpenCV's ECC criterion.
+- A robust kernel, `SSD(robust=Charbonnier(scale))` or `Huber(scale)` (aliases `"charbonnier"`,
+  `"huber"` with `robust_scale`): `ψ` turns the squared error into a robust penalty `2ρ(e)`
+  (`ψ(e) = sign(e) sqrt(2ρ(e))`), linear rather than quadratic beyond the scale `ε`, so occluded
+  pixels pull far less; `ε` is in units of σ. Charbonnier, `ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`, is
+  smooth everywhere; Huber is `e²/2` inside `ε`, `ε(|e| - ε/2)` outside.
+
+Each residual of `SSD` and `ZNCC` depends on its own pixel's value and validity, besides a few
+sums over all pixels (`statistics`): the refinement forms their Jacobian in closed form from that
+structure. Any other `AbstractLoss` (your own) is differentiated by forward-mode autodiff, one
+tangent per corner coordinate.
 """
 
 from __future__ import annotations
 
+import abc
+import dataclasses
+from typing import ClassVar, Literal
+
+import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jaxtyping import Float
 
-from ._checks import check_choice
 from ._xla import before_reduction
 
-__all__ = ["LOSSES", "ROBUST", "photometric_residuals", "pixel_residuals", "residual_statistics",
-           "robust_residual", "statistics_use_values", "template_statistics"]
+__all__ = ["LOSSES", "ROBUST", "SSD", "ZNCC", "AbstractLoss", "AbstractRobust", "Charbonnier",
+           "Huber", "as_loss", "photometric_residuals", "template_statistics"]
 
 LOSSES = ("ssd", "zncc")
 ROBUST = (None, "charbonnier", "huber")
+LossName = Literal["ssd", "zncc"]
+RobustName = Literal["charbonnier", "huber"]
 
 # A standard deviation never counts as smaller than this fraction of the root mean square of the
 # values (nor than the absolute floor below): a flat or empty patch gets finite normalised errors.
@@ -48,25 +62,122 @@ _STD_REL_FLOOR = 1e-6
 _STD_ABS_FLOOR = 1e-12
 
 
-def robust_residual(e: Array, kind: str | None, scale: Array | float) -> Array:
-    """`ψ(e) = e · sqrt(2ρ(e) / e²)`, written so that it is smooth and finite at `e = 0`.
+# ---------------------------------------------------------------------------------------------
+# Robust kernels
+# ---------------------------------------------------------------------------------------------
 
-    **Arguments:** `e` errors (any shape); `kind` one of `ROBUST`; `scale` the robust scale `ε`
-    (positive, broadcastable). **Returns:** `ψ(e)`, same shape; `ψ(e) ≈ e` for `|e| << ε`.
+
+class AbstractRobust(eqx.Module):
+    """A robust kernel: `ψ(e)` with `ψ(e)² = 2ρ(e)`, `ψ(e) ≈ e` for `|e|` well under `scale`.
+
+    Subclasses hold `scale` (the robust scale `ε`, a positive Python number, in template
+    standard deviations) and implement `__call__(e) -> ψ(e)`, elementwise, smooth and finite at
+    `e = 0`.
     """
-    check_choice(kind, "robust", ROBUST)
-    if kind is None:
-        return e
-    if kind == "charbonnier":
+
+    scale: eqx.AbstractVar[float]
+
+    def __check_init__(self):
+        if not (isinstance(self.scale, (int, float)) and np.isfinite(self.scale)
+                and self.scale > 0):
+            raise ValueError(f"`scale` of {type(self).__name__} must be a positive finite number, "
+                             f"got {self.scale!r}")
+
+    @abc.abstractmethod
+    def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        """`ψ(e)`, of `e`'s shape."""
+
+
+class Charbonnier(AbstractRobust):
+    """`ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`: quadratic near 0, linear beyond `ε`, smooth everywhere.
+    """
+
+    scale: float = eqx.field(default=0.02, static=True)
+
+    def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         # 2ρ/e² = 2 / (1 + sqrt(1 + s)), s = (e/ε)²: no division by e anywhere
-        s = jnp.square(e / scale)
+        s = jnp.square(e / self.scale)
         return e * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + s)))
-    # huber: 2ρ/e² = 1 inside, (2ε|e| - ε²)/e² outside (there e² > ε² > 0: double where)
-    a = jnp.abs(e)
-    outside = a > scale
-    e2 = jnp.where(outside, jnp.square(e), 1.0)
-    factor = jnp.where(outside, (2.0 * scale * a - jnp.square(scale)) / e2, 1.0)
-    return e * jnp.sqrt(factor)
+
+
+class Huber(AbstractRobust):
+    """`ρ(e) = e²/2` for `|e| <= ε`, `ε(|e| - ε/2)` beyond."""
+
+    scale: float = eqx.field(default=0.02, static=True)
+
+    def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        # 2ρ/e² = 1 inside, (2ε|e| - ε²)/e² outside (there e² > ε² > 0: double where)
+        a = jnp.abs(e)
+        outside = a > self.scale
+        e2 = jnp.where(outside, jnp.square(e), 1.0)
+        factor = jnp.where(outside, (2.0 * self.scale * a - self.scale ** 2) / e2, 1.0)
+        return e * jnp.sqrt(factor)
+
+
+_ROBUST_KERNELS = {"charbonnier": Charbonnier, "huber": Huber}
+
+
+# ---------------------------------------------------------------------------------------------
+# Losses
+# ---------------------------------------------------------------------------------------------
+
+
+class AbstractLoss(eqx.Module):
+    """A photometric loss, as least-squares residuals: the interface `refine_corners(...,
+    loss=...)` and `photometric_residuals` take.
+
+    Implement `residuals(template, warped, mask, valid) -> r`:
+
+    - `template`: the template's values, `(h, w, C)` (one pyramid level of it);
+    - `warped`: the image sampled where those pixels land, `(h, w, C)`;
+    - `mask`: the template's weights in `[0, 1]`, `(h, w)`;
+    - `valid`: the samples' validity in `[0, 1]`, `(h, w)`: 0 outside the image, ramping to 1
+      within a pixel of its border (weigh by it, so that pixels leaving the image stop counting);
+    - returns the residuals `r`, 1-D, any length; the loss is `Σ r² / max(Σ mask², 1)` and
+      should not fall as pixels leave the image (normalise by the weight inside, as the built-in
+      losses do).
+
+    It must be differentiable (finite derivatives) in `warped` and `valid`. The refinement
+    differentiates it by forward-mode autodiff, one tangent per corner coordinate; `SSD` and
+    `ZNCC` keep a closed-form Jacobian. Fields that are JAX arrays are traced; other fields
+    (Python numbers) are compile-time constants.
+
+    Example: a loss on the image gradients' orientation, blind to contrast and its sign (a
+    gradient-orientation loss):
+
+    ```python
+    import equinox as eqx
+    import jax.numpy as jnp
+    import persp_jax as pj
+
+    class Orientation(pj.AbstractLoss):
+        eps: float = 1e-3  # gradients weaker than this (in image units) carry little weight
+
+        def residuals(self, template, warped, mask, valid):
+            def unit_gradient(img):  # (h-1, w-1, C, 2): forward differences, normalised
+                g = jnp.stack([img[:-1, 1:] - img[:-1, :-1], img[1:, :-1] - img[:-1, :-1]], -1)
+                return g / jnp.sqrt(jnp.sum(g**2, -1, keepdims=True) + self.eps**2)
+
+            gt, gw = unit_gradient(template), unit_gradient(warped)
+            sine = gt[..., 0] * gw[..., 1] - gt[..., 1] * gw[..., 0]  # of the angle between them
+            weight = (mask * valid)[:-1, :-1, None]
+            inside = jnp.maximum(jnp.sum(weight**2), 1.0)
+            own = jnp.maximum(jnp.sum(mask**2), 1.0)
+            return (weight * sine * jnp.sqrt(own / inside)).reshape(-1)
+
+    result = pj.refine_corners(template, image, corners, loss=Orientation())
+    ```
+    """
+
+    @abc.abstractmethod
+    def residuals(
+        self,
+        template: Float[Array, "*pixels C"],
+        warped: Float[Array, "*pixels C"],
+        mask: Float[Array, "*pixels"],
+        valid: Float[Array, "*pixels"],
+    ) -> Float[Array, " M"]:
+        """The residuals `r` (1-D), `Σ r² = max(Σ mask², 1) · loss`."""
 
 
 def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tuple[Array, Array]:
@@ -84,40 +195,9 @@ def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tup
     return mean + shift, jnp.sqrt(var + floor)
 
 
-def photometric_residuals(
-    template: Float[Array, "N C"],
-    warped: Float[Array, "N C"],
-    mask: Float[Array, " N"],
-    valid: Float[Array, " N"],
-    *,
-    loss: str = "ssd",
-    robust: str | None = None,
-    robust_scale: float = 0.02,
-) -> Float[Array, " N*C"]:
-    """Residuals `r` with `Σ r² = K · loss`, `K = Σ mask²` (see the module doc).
-
-    **Arguments:**
-    - `template`: template values, shape `(N, C)` (N pixels, C channels).
-    - `warped`: the image sampled where those pixels land, shape `(N, C)`.
-    - `mask`: the template's weights in `[0, 1]`, shape `(N,)`.
-    - `valid`: the samples' validity in `[0, 1]` (0 outside the image), shape `(N,)`.
-    - `loss`: `"ssd"` or `"zncc"`; `robust`: `None`, `"charbonnier"` or `"huber"`;
-      `robust_scale`: the robust scale `ε`, in template standard deviations.
-
-    **Returns:** residuals, shape `(N·C,)`. Finite for any finite input, including all-zero
-    weights (residuals 0) and flat patches.
-    """
-    check_choice(loss, "loss", LOSSES)
-    check_choice(robust, "robust", ROBUST)
-    stats = residual_statistics(template, warped, mask, valid, loss=loss)
-    return pixel_residuals(template, warped, mask, valid, stats,
-                           template_statistics(template, mask), loss=loss, robust=robust,
-                           robust_scale=robust_scale)
-
-
 def template_statistics(template: Float[Array, "N C"], mask: Float[Array, " N"]
                         ) -> tuple[Array, Array]:
-    """The sums over the template alone that `pixel_residuals` needs: its own weight
+    """The sums over the template alone that the built-in losses need: its own weight
     `K = max(Σ mask², 1)` `()` and its standard deviation under `mask²` `(C,)` (the SSD's unit).
 
     Constant while the corners change: the refinement computes them once per pyramid level.
@@ -129,63 +209,192 @@ def template_statistics(template: Float[Array, "N C"], mask: Float[Array, " N"]
     return own, _weighted_stats(template, mask2, own, shift)[1]
 
 
-def residual_statistics(
-    template: Float[Array, "N C"],
-    warped: Float[Array, "N C"],
-    mask: Float[Array, " N"],
-    valid: Float[Array, " N"],
-    *,
-    loss: str = "ssd",
-) -> tuple[Array, ...]:
-    """The sums over all pixels that `photometric_residuals` depends on through `warped` and
-    `valid`: the weight inside the image `()`, and for `"zncc"` the template's and the warped
-    values' weighted means and standard deviations `(C,)` each. Everything else is per pixel
-    (`pixel_residuals`), which is what lets `_residuals` apply the chain rule in closed form.
+class PixelLoss(AbstractLoss):
+    """A loss whose residual `(i, c)` depends on `warped[i, c]` and `valid[i]` only, besides a few
+    sums over all pixels (`statistics`) and the template's own (`template_statistics`): the
+    structure the refinement's closed-form Jacobian relies on. Base of `SSD` and `ZNCC`.
+
+    `robust`: `None` or an `AbstractRobust` applied to the errors. `uses_values`: whether
+    `statistics` depend on the warped values (not only on the validity).
     """
-    check_choice(loss, "loss", LOSSES)
+
+    robust: AbstractRobust | None = eqx.field(default=None, static=True)
+    uses_values: ClassVar[bool]
+
+    def __check_init__(self):
+        if self.robust is not None and not isinstance(self.robust, AbstractRobust):
+            raise TypeError(f"`robust` must be None or a persp_jax.AbstractRobust, got "
+                            f"{self.robust!r}")
+
+    @abc.abstractmethod
+    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
+        """The sums over all pixels, weight inside the image `max(Σ (mask · valid)², 1)` first."""
+
+    @abc.abstractmethod
+    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
+               ) -> Float[Array, "N C"]:
+        """The per-pixel errors `e`, before the robust kernel and the weights."""
+
+    def pixel_residuals(
+        self,
+        template: Float[Array, "N C"],
+        warped: Float[Array, "N C"],
+        mask: Float[Array, " N"],
+        valid: Float[Array, " N"],
+        statistics: tuple[Array, ...],
+        template_stats: tuple[Array, Array],
+    ) -> Float[Array, " N*C"]:
+        """The residuals, pixel-major, given `statistics` and `template_stats =
+        template_statistics(template, mask)`."""
+        own = template_stats[0]
+        inside = statistics[0]
+        error = self.errors(template, warped, statistics, template_stats)
+        if self.robust is not None:
+            error = self.robust(error)
+        scale = mask * valid * jnp.sqrt(own / (inside * template.shape[-1]))
+        return (scale[:, None] * error).reshape(-1)
+
+    def residuals(
+        self,
+        template: Float[Array, "*pixels C"],
+        warped: Float[Array, "*pixels C"],
+        mask: Float[Array, "*pixels"],
+        valid: Float[Array, "*pixels"],
+    ) -> Float[Array, " M"]:
+        c = template.shape[-1]
+        t, v = template.reshape(-1, c), warped.reshape(-1, c)
+        m, ok = mask.reshape(-1), valid.reshape(-1)
+        return self.pixel_residuals(t, v, m, ok, self.statistics(t, v, m, ok),
+                                    template_statistics(t, m))
+
+
+def _inside(mask: Array, valid: Array) -> tuple[Array, Array]:
+    """Per-pixel squared weights `(N,)` and their sum inside the image, at least 1, `()`."""
     w2 = jnp.square(mask) * jnp.square(valid)
-    inside = jnp.maximum(jnp.sum(before_reduction(w2)), 1.0)
-    if loss == "ssd":
-        return (inside,)
-    # the template's plain mean: a constant shift near both images' means
-    shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
-    return (inside, *_weighted_stats(template, w2, inside, shift),
-            *_weighted_stats(warped, w2, inside, shift))
+    return w2, jnp.maximum(jnp.sum(before_reduction(w2)), 1.0)
 
 
-def statistics_use_values(loss: str) -> bool:
-    """Whether `residual_statistics(..., loss=loss)` depend on the warped values (`"zncc"`), not
-    only on the validity (`"ssd"`)."""
-    check_choice(loss, "loss", LOSSES)
-    return loss != "ssd"
+class SSD(PixelLoss):
+    """Sum of squared differences, in units of the template's standard deviation:
+    `e = (v - t) / σ_t` (see the module doc). `robust`: `None` or an `AbstractRobust`."""
+
+    uses_values: ClassVar[bool] = False
+
+    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
+        return (_inside(mask, valid)[1],)
+
+    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
+               ) -> Float[Array, "N C"]:
+        return (warped - template) / template_stats[1]
 
 
-def pixel_residuals(
-    template: Float[Array, "N C"],
-    warped: Float[Array, "N C"],
-    mask: Float[Array, " N"],
-    valid: Float[Array, " N"],
-    stats: tuple[Array, ...],
-    template_stats: tuple[Array, Array],
-    *,
-    loss: str = "ssd",
-    robust: str | None = None,
-    robust_scale: float = 0.02,
-) -> Float[Array, " N*C"]:
-    """`photometric_residuals` given `stats = residual_statistics(...)` and `template_stats =
-    template_statistics(template, mask)`: residual `(i, c)` depends on `warped[i, c]` and
-    `valid[i]` only, besides the statistics (and the template and mask).
+class ZNCC(PixelLoss):
+    """Zero-mean normalised cross-correlation: `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t` per channel,
+    `loss = 2 (1 - ZNCC)`; ignores a gain and bias change of the image. `robust`: `None` or an
+    `AbstractRobust`."""
+
+    uses_values: ClassVar[bool] = True
+
+    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
+        """Weight inside the image `()`, then the template's and the warped values' weighted
+        means and standard deviations `(C,)` each."""
+        w2, inside = _inside(mask, valid)
+        # the template's plain mean: a constant shift near both images' means
+        shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
+        return (inside, *_weighted_stats(template, w2, inside, shift),
+                *_weighted_stats(warped, w2, inside, shift))
+
+    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
+               ) -> Float[Array, "N C"]:
+        t_mean, t_std, v_mean, v_std = statistics[1:]
+        return (warped - v_mean) / v_std - (template - t_mean) / t_std
+
+
+_LOSSES = {"ssd": SSD, "zncc": ZNCC}
+
+
+def _choices(names: tuple, kind: str) -> str:
+    return f"one of {names} or a persp_jax.{kind} instance"
+
+
+def _as_robust(robust, robust_scale) -> AbstractRobust | None:
+    if robust is None or isinstance(robust, AbstractRobust):
+        return robust
+    if isinstance(robust, str) and robust in _ROBUST_KERNELS:
+        if (not isinstance(robust_scale, (int, float)) or isinstance(robust_scale, bool)
+                or not np.isfinite(robust_scale) or robust_scale <= 0):
+            raise ValueError(f"`robust_scale` must be a positive finite number, got "
+                             f"{robust_scale!r}")
+        return _ROBUST_KERNELS[robust](float(robust_scale))
+    error = ValueError if isinstance(robust, str) else TypeError
+    raise error(f"`robust` must be {_choices(ROBUST, 'AbstractRobust')}, got {robust!r}")
+
+
+def as_loss(loss: LossName | AbstractLoss = "ssd",
+            robust: RobustName | AbstractRobust | None = None,
+            robust_scale: float = 0.02) -> AbstractLoss:
+    """The loss object that `loss`, `robust` and `robust_scale` name.
+
+    **Arguments:**
+    - `loss`: `"ssd"`, `"zncc"` (aliases of `SSD()`, `ZNCC()`) or an `AbstractLoss` instance.
+    - `robust`: `None`, `"charbonnier"`, `"huber"` (aliases of `Charbonnier(robust_scale)`,
+      `Huber(robust_scale)`) or an `AbstractRobust` instance: the robust kernel of a built-in loss
+      (a loss of your own applies its own).
+    - `robust_scale`: the scale of a kernel named by a string, in template standard deviations.
+
+    **Raises:** `ValueError` for an unknown name, `TypeError` for an object of another type (both
+    listing the choices), `ValueError` for a robust kernel that cannot apply (a loss of your own,
+    or a built-in loss that already has one) and for a `robust_scale` that is not positive.
     """
-    check_choice(loss, "loss", LOSSES)
-    check_choice(robust, "robust", ROBUST)
-    own, t_std = template_stats
-    inside = stats[0]
-    channels = template.shape[-1]
-    if loss == "ssd":
-        error = (warped - template) / t_std
-    else:
-        t_mean, t_std, v_mean, v_std = stats[1:]
-        error = (warped - v_mean) / v_std - (template - t_mean) / t_std
-    error = robust_residual(error, robust, robust_scale)
-    scale = mask * valid * jnp.sqrt(own / (inside * channels))
-    return (scale[:, None] * error).reshape(-1)
+    kernel = _as_robust(robust, robust_scale)
+    if isinstance(loss, str) and loss in _LOSSES:
+        return _LOSSES[loss](robust=kernel)
+    if not isinstance(loss, AbstractLoss):
+        hint = (f"; call the class: {loss.__name__}()" if isinstance(loss, type)
+                and issubclass(loss, AbstractLoss) else "")
+        error = ValueError if isinstance(loss, str) else TypeError
+        raise error(f"`loss` must be {_choices(LOSSES, 'AbstractLoss')}, got {loss!r}{hint}")
+    if kernel is None:
+        return loss
+    if not isinstance(loss, PixelLoss):
+        raise ValueError(f"`robust` applies to the built-in losses (SSD, ZNCC); the loss "
+                         f"{type(loss).__name__} must apply its own robust kernel, got "
+                         f"robust={robust!r}")
+    if loss.robust is not None:
+        raise ValueError(f"`robust` given twice: the loss {loss!r} already has a robust kernel")
+    return dataclasses.replace(loss, robust=kernel)
+
+
+def photometric_residuals(
+    template: Float[Array, "*pixels C"],
+    warped: Float[Array, "*pixels C"],
+    mask: Float[Array, "*pixels"],
+    valid: Float[Array, "*pixels"],
+    *,
+    loss: LossName | AbstractLoss = "ssd",
+    robust: RobustName | AbstractRobust | None = None,
+    robust_scale: float = 0.02,
+) -> Float[Array, " M"]:
+    """Residuals `r` with `Σ r² = K · loss`, `K = max(Σ mask², 1)` (see the module doc): the
+    loss `as_loss(loss, robust, robust_scale)` of the template values against warped ones.
+
+    **Arguments:**
+    - `template`: template values, shape `(N, C)` (N pixels, C channels) or `(h, w, C)` (a loss
+      that compares neighbouring pixels needs the image layout; the built-in ones do not).
+    - `warped`: the image sampled where those pixels land, of the template's shape.
+    - `mask`: the template's weights in `[0, 1]`, shape `(N,)` or `(h, w)`.
+    - `valid`: the samples' validity in `[0, 1]` (0 outside the image), the mask's shape.
+    - `loss`: `"ssd"`, `"zncc"` or an `AbstractLoss`; `robust`: `None`, `"charbonnier"`,
+      `"huber"` or an `AbstractRobust`; `robust_scale`: the scale of a kernel named by a string,
+      in template standard deviations.
+
+    **Returns:** residuals, 1-D: for the built-in losses shape `(N·C,)`, pixel-major. Finite for
+    any finite input, including all-zero weights (residuals 0) and flat patches.
+    """
+    return as_loss(loss, robust, robust_scale).residuals(template, warped, mask, valid)

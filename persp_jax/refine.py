@@ -27,10 +27,10 @@ import optimistix as optx
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int
 
-from ._checks import check_choice, check_trailing, compute_dtype
+from ._checks import check_trailing, compute_dtype
 from ._residuals import LevelResidual, level_data
 from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
-from .losses import LOSSES, ROBUST
+from .losses import AbstractLoss, AbstractRobust, LossName, RobustName, as_loss
 from .pyramid import (
     MIN_LEVEL_SIZE,
     blur,
@@ -183,9 +183,7 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | N
 class _Options(eqx.Module):
     dtype: np.dtype = eqx.field(static=True)
     levels: int = eqx.field(static=True)
-    loss: str = eqx.field(static=True)
-    robust: str | None = eqx.field(static=True)
-    robust_scale: float = eqx.field(static=True)
+    loss: AbstractLoss  # its array fields (a loss of the user's) are traced, the rest static
     max_steps: int = eqx.field(static=True)
     min_coverage: float = eqx.field(static=True)
     prefilter: bool = eqx.field(static=True)
@@ -244,8 +242,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     y = corners
     num_steps, level_success = [], []
     for k, (level, t, img, m, blur_grid) in enumerate(stages):
-        residual = LevelResidual(level, height, width, options.loss, options.robust,
-                                 options.robust_scale, blur_grid)
+        residual = LevelResidual(level, height, width, options.loss, blur_grid)
         data = level_data(
             template=t.reshape(-1, channels),
             mask=m.reshape(-1),
@@ -311,8 +308,8 @@ def refine_corners(
     corners: Float[ArrayLike, "4 2"],
     *,
     mask: Float[ArrayLike, "h w"] | None = None,
-    loss: str = "ssd",
-    robust: str | None = None,
+    loss: LossName | AbstractLoss = "ssd",
+    robust: RobustName | AbstractRobust | None = None,
     robust_scale: float = 0.02,
     levels: int | None = None,
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
@@ -338,8 +335,12 @@ def refine_corners(
       channels. No batch dims: `jax.vmap` over `(template, image, corners)` for batches.
     - `corners`: `(4, 2)` initial corners in image pixels, TL, TR, BR, BL, as `(x, y)`.
     - `mask`: optional `(h, w)` template weights in `[0, 1]` (0 = ignore the pixel).
-    - `loss`: `"ssd"` or `"zncc"` (zero-mean normalised: ignores gain and bias); `robust`:
-      `None`, `"charbonnier"` or `"huber"` (for occlusion); `robust_scale` (see `losses.py`).
+    - `loss`: `"ssd"` or `"zncc"` (zero-mean normalised: ignores gain and bias), aliases of
+      `SSD()` and `ZNCC()`, or any `AbstractLoss` (a loss of your own is differentiated by
+      forward-mode autodiff; the built-in ones have a closed-form Jacobian). `robust`: `None`,
+      `"charbonnier"` or `"huber"` (for occlusion; aliases of `Charbonnier(robust_scale)`,
+      `Huber(robust_scale)`), or an `AbstractRobust`, for the built-in losses; `robust_scale`:
+      the scale of a kernel named by a string (see `losses.py`).
     - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (128 px: 3, 256 px: 4).
       The template's coarsest level must keep a side of at least `MIN_LEVEL_SIZE` (8) pixels.
     - `solver`: any optimistix least-squares solver or minimiser; default
@@ -399,8 +400,7 @@ def refine_corners(
     height, width = t_shape[:2]
     if min(img_shape[:2]) < 2:
         raise ValueError(f"`image` must be at least 2x2 pixels, got shape {img_shape[:2]}")
-    check_choice(loss, "loss", LOSSES)
-    check_choice(robust, "robust", ROBUST)
+    loss = as_loss(loss, robust, robust_scale)
     if levels is None:
         levels = default_levels(height, width)
     if not isinstance(levels, int) or isinstance(levels, bool) or levels < 1:
@@ -432,6 +432,6 @@ def refine_corners(
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
-    options = _Options(dtype, levels, loss, robust, float(robust_scale), max_steps,
+    options = _Options(dtype, levels, loss, max_steps,
                        float(min_coverage), bool(prefilter), bool(polish))
     return _refine_jit(t, img, c, m, solver, coarse_solver, options)

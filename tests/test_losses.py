@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from persp_jax.losses import photometric_residuals, robust_residual
+from persp_jax.losses import Charbonnier, Huber, photometric_residuals
 
 rng = np.random.default_rng(0)
 T = jnp.asarray(rng.random((200, 2)))
@@ -39,15 +39,15 @@ def test_zncc_ignores_gain_and_bias():
     assert loss(T, V, loss="zncc") == pytest.approx(2 * (1 - zncc), rel=1e-9)
 
 
-@pytest.mark.parametrize("kind", ["charbonnier", "huber"])
+@pytest.mark.parametrize("kind", [Charbonnier, Huber])
 def test_robust_residual(kind):
     e = jnp.array([-50.0, -1.0, -1e-3, 0.0, 1e-3, 1.0, 50.0])
-    psi = robust_residual(e, kind, 0.1)
+    psi = kind(0.1)(e)
     np.testing.assert_allclose(psi[2:5], e[2:5], rtol=1e-4)  # quadratic near 0
     assert np.all(np.sign(psi) == np.sign(e))
     # far out the penalty psi² = 2ρ grows linearly: psi ≈ sqrt(2 ε |e|)
     np.testing.assert_allclose(np.abs(np.asarray(psi)[[0, 6]]), np.sqrt(2 * 0.1 * 50), rtol=1e-2)
-    grad = jax.vmap(jax.grad(lambda x: robust_residual(x, kind, 0.1)))(e)
+    grad = jax.vmap(jax.grad(kind(0.1)))(e)
     assert np.all(np.isfinite(grad))
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from persp_jax._residuals import LevelResidual, level_data
+from persp_jax.losses import SSD, ZNCC, as_loss
 from persp_jax.pyramid import blur
 from persp_jax.refine import _level_grid
 
@@ -33,7 +34,7 @@ PARTLY_OUTSIDE = INSIDE + jnp.asarray([20.0, 3.0])
 @pytest.mark.parametrize("loss, robust", [("ssd", None), ("ssd", "huber"), ("zncc", None),
                                           ("zncc", "charbonnier")])
 def test_jacobian_matches_autodiff(loss, robust, blur_grid):
-    residual = LevelResidual(0, S, S, loss, robust, 0.02, blur_grid)
+    residual = LevelResidual(0, S, S, as_loss(loss, robust), blur_grid)
     ours = jax.jit(residual.value_and_jacobian)
     plain = jax.jit(lambda y: (residual.plain(y, DATA), jax.jacfwd(residual.plain)(y, DATA)))
     # the custom JVP answers corner tangents from that matrix
@@ -51,7 +52,7 @@ def test_jacobian_matches_autodiff(loss, robust, blur_grid):
 
 @pytest.mark.parametrize("loss", ["ssd", "zncc"])
 def test_normal_equations_are_the_jacobians_and_only_formed_where_needed(loss):
-    residual = LevelResidual(0, S, S, loss, None, 0.02)
+    residual = LevelResidual(0, S, S, as_loss(loss))
     for corners in (INSIDE, PARTLY_OUTSIDE):
         r, jac = jax.jit(residual.value_and_jacobian)(corners, DATA)
         # `needed` as the solver's: a traced verdict on the residuals
@@ -69,7 +70,7 @@ def test_normal_equations_are_the_jacobians_and_only_formed_where_needed(loss):
 def test_inside_ramp_tells_which_jacobian_is_formed():
     # INSIDE skips the validity's derivatives, PARTLY_OUTSIDE needs them (both are checked
     # against autodiff above)
-    residual = LevelResidual(0, S, S, "ssd", None, 0.02)
+    residual = LevelResidual(0, S, S, SSD())
     inside = jax.jit(lambda c: residual.inside_ramp(residual.homography(c), DATA))
     assert bool(inside(INSIDE)) and not bool(inside(PARTLY_OUTSIDE))
     # a corner within the ramp (1 px) plus its rounding margin of the border, or beyond it
@@ -82,14 +83,14 @@ def test_inside_ramp_tells_which_jacobian_is_formed():
     bowtie = INSIDE[jnp.asarray([0, 2, 1, 3])]
     assert not bool(inside(bowtie))
     # a coarser level's pixels: the same corners, halved
-    coarse = LevelResidual(1, S, S, "ssd", None, 0.02)
+    coarse = LevelResidual(1, S, S, SSD())
     coarse_image = dataclasses.replace(DATA, image=IMAGE[::2, ::2])
     assert bool(coarse.inside_ramp(coarse.homography(INSIDE / 2), coarse_image))
 
 
 @pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
 def test_data_tangents_match_autodiff(blur_grid):
-    residual = LevelResidual(0, S, S, "zncc", None, 0.02, blur_grid)
+    residual = LevelResidual(0, S, S, ZNCC(), blur_grid)
     t_image = jnp.asarray(RNG.normal(size=IMAGE.shape))
     t_data = dataclasses.replace(jax.tree.map(jnp.zeros_like, DATA), image=t_image)
     t_y = jnp.asarray(RNG.normal(size=(4, 2)))
@@ -108,8 +109,8 @@ def test_data_tangents_match_autodiff(blur_grid):
 
 
 def test_blurred_values_are_the_warped_image_blurred_on_the_template_grid():
-    unblurred = LevelResidual(0, S, S, "ssd", None, 0.02)
-    blurred = LevelResidual(0, S, S, "ssd", None, 0.02, (S, S))
+    unblurred = LevelResidual(0, S, S, SSD())
+    blurred = LevelResidual(0, S, S, SSD(), (S, S))
     values, valid = unblurred.warped(INSIDE, DATA)
     values_blurred, valid_blurred = blurred.warped(INSIDE, DATA)
     expected = blur(values.reshape(S, S, -1)).reshape(values.shape)
