@@ -1,11 +1,14 @@
-"""Photometric residuals: known values, invariances, robustness, weights, finiteness."""
+"""Photometric residuals: known values, invariances, robustness, weights, finiteness; the loss
+objects, their string aliases, a loss of one's own (through the refinement too), bad choices."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import skimage.data
 
-from persp_jax.losses import Charbonnier, Huber, photometric_residuals
+import persp_jax as pj
+from persp_jax.losses import Charbonnier, Huber, as_loss, photometric_residuals
 
 rng = np.random.default_rng(0)
 T = jnp.asarray(rng.random((200, 2)))
@@ -116,3 +119,98 @@ def test_gradients_wrt_template_and_mask(kind):
         return photometric_residuals(t, v, mask, jnp.ones(n), loss=kind)
 
     check_grads(f, (t, mask), order=1, modes=("fwd", "rev"), eps=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# The loss objects: aliases, a loss of one's own, bad choices
+# ---------------------------------------------------------------------------------------------
+
+
+class Orientation(pj.AbstractLoss):
+    """`AbstractLoss`'s docstring example: a gradient-orientation loss."""
+
+    eps: float = 1e-3
+
+    def residuals(self, template, warped, mask, valid):
+        def unit_gradient(img):  # (h-1, w-1, C, 2): forward differences, normalised
+            g = jnp.stack([img[:-1, 1:] - img[:-1, :-1], img[1:, :-1] - img[:-1, :-1]], -1)
+            return g / jnp.sqrt(jnp.sum(g**2, -1, keepdims=True) + self.eps**2)
+
+        gt, gw = unit_gradient(template), unit_gradient(warped)
+        sine = gt[..., 0] * gw[..., 1] - gt[..., 1] * gw[..., 0]  # of the angle between them
+        weight = (mask * valid)[:-1, :-1, None]
+        inside = jnp.maximum(jnp.sum(weight**2), 1.0)
+        own = jnp.maximum(jnp.sum(mask**2), 1.0)
+        return (weight * sine * jnp.sqrt(own / inside)).reshape(-1)
+
+
+def test_strings_are_aliases_of_the_loss_objects():
+    assert as_loss("ssd") == pj.SSD() and as_loss("zncc") == pj.ZNCC()
+    assert as_loss("ssd", "charbonnier") == pj.SSD(robust=pj.Charbonnier(0.02))
+    assert as_loss("zncc", "huber", 0.5) == pj.ZNCC(robust=pj.Huber(0.5))
+    assert as_loss(pj.ZNCC(), pj.Huber(0.3)) == pj.ZNCC(robust=pj.Huber(0.3))
+    custom = Orientation()
+    assert as_loss(custom) is custom
+    for name, obj, robust in [("ssd", pj.SSD(), None), ("zncc", pj.ZNCC(), None),
+                              ("ssd", pj.SSD(robust=pj.Huber(0.5)), "huber")]:
+        np.testing.assert_array_equal(
+            photometric_residuals(T, V, ONES, ONES, loss=name, robust=robust, robust_scale=0.5),
+            photometric_residuals(T, V, ONES, ONES, loss=obj))
+
+
+@pytest.mark.parametrize("loss", [pj.SSD(), pj.ZNCC(robust=pj.Charbonnier(0.1))])
+def test_builtin_losses_ignore_the_pixel_layout(loss):
+    mask, valid = jnp.linspace(0.2, 1.0, 200), jnp.linspace(1.0, 0.5, 200)
+    flat = photometric_residuals(T, V, mask, valid, loss=loss)
+    grid = photometric_residuals(T.reshape(10, 20, 2), V.reshape(10, 20, 2), mask.reshape(10, 20),
+                                 valid.reshape(10, 20), loss=loss)
+    np.testing.assert_array_equal(flat, grid)
+
+
+def test_custom_loss_through_photometric_residuals():
+    t, v = T.reshape(10, 20, 2), V.reshape(10, 20, 2)
+    ones = jnp.ones((10, 20))
+    r = photometric_residuals(t, v, ones, ones, loss=Orientation())
+    assert r.shape == (9 * 19 * 2,)
+    assert float(jnp.max(jnp.abs(photometric_residuals(t, t, ones, ones,
+                                                       loss=Orientation())))) == 0.0
+    # blind to the contrast and its sign, as the orientation of the gradients is
+    np.testing.assert_allclose(photometric_residuals(t, 0.5 - 3 * t, ones, ones,
+                                                     loss=Orientation(1e-9)), 0.0, atol=1e-9)
+
+
+def test_bad_loss_objects():
+    with pytest.raises(ValueError, match=r"`loss` must be one of \('ssd', 'zncc'\)"):
+        as_loss("l1")
+    with pytest.raises(TypeError, match="`loss` must be .*AbstractLoss.*got 3"):
+        as_loss(3)
+    with pytest.raises(TypeError, match=r"call the class: SSD\(\)"):
+        as_loss(pj.SSD)
+    with pytest.raises(TypeError, match="`robust` must be one of .*'huber'"):
+        as_loss("ssd", 0.5)
+    with pytest.raises(ValueError, match="robust_scale"):
+        as_loss("ssd", "huber", 0.0)
+    with pytest.raises(ValueError, match="`robust` applies to the built-in losses"):
+        as_loss(Orientation(), "huber")
+    with pytest.raises(ValueError, match="`robust` given twice"):
+        as_loss(pj.SSD(robust=pj.Huber()), "charbonnier")
+    with pytest.raises(ValueError, match="`scale` of Charbonnier"):
+        pj.Charbonnier(-1.0)
+    with pytest.raises(TypeError, match="`robust` must be None or a persp_jax.AbstractRobust"):
+        pj.SSD(robust="huber")
+    with pytest.raises(TypeError, match="abstract"):
+        pj.AbstractLoss()
+
+
+def test_refine_with_a_custom_loss_converges_on_a_photograph():
+    image = skimage.data.camera().astype(np.float32) / 255.0
+    x0, y0, s = 200, 120, 48
+    true = np.array([[x0, y0], [x0 + s - 1, y0], [x0 + s - 1, y0 + s - 1], [x0, y0 + s - 1]],
+                    np.float32)
+    starts = true + np.random.default_rng(1).normal(0, 2.0, (2, 4, 2)).astype(np.float32)
+    refine = jax.jit(jax.vmap(lambda c: pj.refine_corners(
+        image[y0:y0 + s, x0:x0 + s], image, c, loss=Orientation())))
+    result = refine(jnp.asarray(starts))
+    assert np.all(np.asarray(result.success))
+    assert np.max(np.abs(np.asarray(result.corners) - true)) < 0.05
+    assert np.all(np.abs(starts - true).max(axis=(1, 2)) > 1.0)

@@ -1,6 +1,8 @@
 """The level residual's custom JVP (a dense Jacobian formed once) agrees with JAX's own
 differentiation of the same residual: w.r.t. the corners (both losses, a robust kernel, a start
-partly outside the image) and w.r.t. the data (the implicit adjoint's tangents).
+partly outside the image) and w.r.t. the data (the implicit adjoint's tangents); a built-in loss
+forced through the generic (forward-mode) path agrees with its closed form; a loss of one's own
+is differentiated right; the sampler's settings serve the plain and the Jacobian paths.
 
 Kept fast: a 16-px template on a 40-px image, float64.
 """
@@ -13,9 +15,11 @@ import numpy as np
 import pytest
 
 from persp_jax._residuals import LevelResidual, level_data
-from persp_jax.losses import SSD, ZNCC, as_loss
+from persp_jax.losses import SSD, ZNCC, AbstractLoss, Charbonnier, as_loss
 from persp_jax.pyramid import blur
 from persp_jax.refine import _level_grid
+from persp_jax.sampling import sample
+from persp_jax.synthesis import transform_points
 
 RNG = np.random.default_rng(0)
 IMAGE = jnp.asarray(RNG.random((40, 40, 2)))
@@ -116,3 +120,82 @@ def test_blurred_values_are_the_warped_image_blurred_on_the_template_grid():
     expected = blur(values.reshape(S, S, -1)).reshape(values.shape)
     np.testing.assert_allclose(values_blurred, expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(valid_blurred, valid)
+
+
+class Delegating(AbstractLoss):
+    """A built-in loss behind the interface of a loss of one's own: the generic Jacobian."""
+
+    inner: AbstractLoss
+
+    def residuals(self, template, warped, mask, valid):
+        return self.inner.residuals(template, warped, mask, valid)
+
+
+class Census(AbstractLoss):
+    """A soft census loss: the signs of each pixel's differences to its right and lower
+    neighbours, smoothed by `tanh`; a loss that compares neighbouring pixels."""
+
+    scale: jax.Array  # traced
+
+    def residuals(self, template, warped, mask, valid):
+        def signs(img):
+            return jnp.stack([jnp.tanh((img[:-1, 1:] - img[:-1, :-1]) / self.scale),
+                              jnp.tanh((img[1:, :-1] - img[:-1, :-1]) / self.scale)], -1)
+
+        weight = (mask * valid)[:-1, :-1, None, None]
+        inside = jnp.maximum(jnp.sum(weight ** 2), 1.0)
+        return (weight * (signs(warped) - signs(template)) / jnp.sqrt(inside)).reshape(-1)
+
+
+@pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
+@pytest.mark.parametrize("loss", [SSD(), ZNCC(robust=Charbonnier(0.5))], ids=["ssd", "zncc"])
+def test_builtin_fast_path_matches_the_generic_path(loss, blur_grid):
+    fast = LevelResidual(0, S, S, loss, blur_grid)
+    generic = LevelResidual(0, S, S, Delegating(loss), blur_grid)
+    for corners in (INSIDE, PARTLY_OUTSIDE):
+        r_fast, jac_fast = jax.jit(fast.value_and_jacobian)(corners, DATA)
+        r_generic, jac_generic = jax.jit(generic.value_and_jacobian)(corners, DATA)
+        np.testing.assert_allclose(r_fast, r_generic, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(jac_fast, jac_generic, rtol=1e-9, atol=1e-12)
+        r_ne, jtj, jtr = generic.normal_equations(corners, DATA)
+        np.testing.assert_allclose(jtj, jac_fast @ jac_fast.T, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(jtr, jac_fast @ r_fast, rtol=1e-9, atol=1e-12)
+
+
+def test_custom_loss_jacobian_matches_reverse_mode_and_finite_differences():
+    residual = LevelResidual(1, 2 * S, 2 * S, Census(jnp.asarray(0.2)))
+    data = dataclasses.replace(DATA, grid=2.0 * DATA.grid)  # a level-1 grid of a 32-px template
+    assert residual.grid_shape == (S, S)
+    corners = INSIDE / 2
+    r, jac = jax.jit(residual.value_and_jacobian)(corners, data)
+    assert r.shape == ((S - 1) ** 2 * 2 * 2,) and jac.shape == (8, r.size)
+    reverse = jax.jit(jax.jacrev(residual))(corners, data).reshape(r.size, 8).T
+    np.testing.assert_allclose(jac, reverse, rtol=1e-9, atol=1e-12)
+    step = 1e-6
+    for k in (0, 5):
+        t = jnp.zeros(8).at[k].set(step).reshape(4, 2)
+        difference = (residual(corners + t, data) - residual(corners - t, data)) / (2 * step)
+        np.testing.assert_allclose(jac[k], difference, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("mode, padding", [("bicubic", "reflection"), ("bilinear", "zeros")])
+def test_sampler_settings_serve_both_paths(mode, padding):
+    residual = LevelResidual(0, S, S, ZNCC(), mode=mode, padding=padding)
+    values, _ = residual.warped(PARTLY_OUTSIDE, DATA)
+    points = transform_points(residual.homography(PARTLY_OUTSIDE), DATA.grid)
+    expected, _ = sample(IMAGE, points[:, 0], points[:, 1], mode=mode, padding=padding)
+    np.testing.assert_allclose(values, expected, rtol=1e-12, atol=1e-12)
+    _, jac = jax.jit(residual.value_and_jacobian)(PARTLY_OUTSIDE, DATA)
+    expected = jax.jacfwd(residual.plain)(PARTLY_OUTSIDE, DATA).reshape(-1, 8).T
+    np.testing.assert_allclose(jac, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_bad_options():
+    with pytest.raises(TypeError, match="`loss` must be a persp_jax.AbstractLoss"):
+        LevelResidual(0, S, S, "ssd")
+    with pytest.raises(ValueError, match="`mode` must be one of"):
+        LevelResidual(0, S, S, SSD(), mode="lanczos")
+    with pytest.raises(ValueError, match="`padding` must be one of"):
+        LevelResidual(0, S, S, SSD(), padding="fill")
+    with pytest.raises(ValueError, match="template pixels"):
+        LevelResidual(1, S, S, Census(jnp.asarray(0.2))).plain(INSIDE, DATA)
