@@ -9,6 +9,7 @@ Kept fast: a 16-px template on a 40-px image, float64.
 
 import dataclasses
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -167,9 +168,10 @@ def test_custom_loss_jacobian_matches_reverse_mode_and_finite_differences():
     data = dataclasses.replace(DATA, grid=2.0 * DATA.grid)  # a level-1 grid of a 32-px template
     assert residual.grid_shape == (S, S)
     corners = INSIDE / 2
-    r, jac = jax.jit(residual.value_and_jacobian)(corners, data)
+    # filter_jit: the residual holds a JAX array (the loss's scale)
+    r, jac = eqx.filter_jit(residual.value_and_jacobian)(corners, data)
     assert r.shape == ((S - 1) ** 2 * 2 * 2,) and jac.shape == (8, r.size)
-    reverse = jax.jit(jax.jacrev(residual))(corners, data).reshape(r.size, 8).T
+    reverse = eqx.filter_jit(jax.jacrev(residual))(corners, data).reshape(r.size, 8).T
     np.testing.assert_allclose(jac, reverse, rtol=1e-9, atol=1e-12)
     step = 1e-6
     for k in (0, 5):
