@@ -6,8 +6,9 @@ The revision's `persp_jax` is extracted with `git archive` into a temporary fold
 `bench/refine.py`'s: a template cut from a photograph, the initial corners the true ones plus
 Gaussian noise of σ px, default options but for `loss`, float32. Every round runs the same trials
 through both versions, in alternating order, and records each version's median time per
-refinement; the table gives the medians over the rounds, their ratio, and the largest difference
-between the two versions' corners.
+refinement; the table gives the medians over the rounds, the median and quartiles of the
+per-round ratios (a round's two versions ran seconds apart, so that ratio is the least disturbed
+by other jobs), and the largest difference between the two versions' corners.
 
 Run: python bench/revisions.py --rev 341faac [--rounds 12] [--trials 8]
 """
@@ -91,12 +92,14 @@ def main():
     print(f"# bench/revisions.py --rev {args.rev}: jax {jax.__version__} "
           f"({jax.default_backend()}), float32, σ = {args.sigma:g}, {args.rounds} rounds x "
           f"{args.trials} refinements, alternating")
-    print(f"| size | loss | this ms | {args.rev} ms | ratio this/{args.rev} | max corner diff px |")
+    print(f"| size | loss | this ms | {args.rev} ms | per-round ratio this/{args.rev}: median "
+          "(quartiles) | max corner diff px |")
     print("|---|---|---|---|---|---|")
     for cell in cells:
-        new, ref = (1e3 * float(np.median(medians[(cell, name)])) for name in versions)
-        print(f"| {cell[0]} | {cell[1]} | {new:.2f} | {ref:.2f} | {new / ref:.3f} | "
-              f"{difference[cell]:.2e} |")
+        new, ref = (np.asarray(medians[(cell, name)]) for name in versions)
+        q1, q2, q3 = np.percentile(new / ref, [25, 50, 75])
+        print(f"| {cell[0]} | {cell[1]} | {1e3 * np.median(new):.2f} | {1e3 * np.median(ref):.2f} "
+              f"| {q2:.3f} ({q1:.3f}–{q3:.3f}) | {difference[cell]:.2e} |")
 
 
 if __name__ == "__main__":
