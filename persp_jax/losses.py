@@ -336,8 +336,7 @@ def _as_robust(robust, robust_scale) -> AbstractRobust | None:
     raise error(f"`robust` must be {_choices(ROBUST, 'AbstractRobust')}, got {robust!r}")
 
 
-def as_loss(loss: LossName | AbstractLoss = "ssd",
-            robust: RobustName | AbstractRobust | None = None,
+def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | None = None,
             robust_scale: float = 0.02) -> AbstractLoss:
     """The loss object that `loss`, `robust` and `robust_scale` name.
 
