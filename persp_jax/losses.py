@@ -44,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+from jax.typing import ArrayLike
 from jaxtyping import Float
 
 from ._xla import before_reduction
@@ -371,10 +372,10 @@ def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | Non
 
 
 def photometric_residuals(
-    template: Float[Array, "*pixels C"],
-    warped: Float[Array, "*pixels C"],
-    mask: Float[Array, "*pixels"],
-    valid: Float[Array, "*pixels"],
+    template: Float[ArrayLike, "*pixels C"],
+    warped: Float[ArrayLike, "*pixels C"],
+    mask: Float[ArrayLike, "*pixels"],
+    valid: Float[ArrayLike, "*pixels"],
     *,
     loss: LossName | AbstractLoss = "ssd",
     robust: RobustName | AbstractRobust | None = None,
@@ -396,4 +397,5 @@ def photometric_residuals(
     **Returns:** residuals, 1-D: for the built-in losses shape `(N·C,)`, pixel-major. Finite for
     any finite input, including all-zero weights (residuals 0) and flat patches.
     """
-    return as_loss(loss, robust, robust_scale).residuals(template, warped, mask, valid)
+    return as_loss(loss, robust, robust_scale).residuals(
+        *(jnp.asarray(x) for x in (template, warped, mask, valid)))
