@@ -193,7 +193,8 @@ def test_sampler_settings_serve_both_paths(mode, padding):
 
 
 def test_bad_options():
-    with pytest.raises(TypeError, match="`loss` must be a persp_jax.AbstractLoss"):
+    # (under runtime type checking, the annotation's TypeError, naming the field too)
+    with pytest.raises(TypeError, match="loss"):
         LevelResidual(0, S, S, "ssd")
     with pytest.raises(ValueError, match="`mode` must be one of"):
         LevelResidual(0, S, S, SSD(), mode="lanczos")
