@@ -19,6 +19,12 @@ if TYPE_CHECKING:  # the public names; at run time each is imported on first use
     from .levenberg_marquardt import (
         NormalEquationsLevenbergMarquardt as NormalEquationsLevenbergMarquardt,
     )
+    from .losses import SSD as SSD
+    from .losses import ZNCC as ZNCC
+    from .losses import AbstractLoss as AbstractLoss
+    from .losses import AbstractRobust as AbstractRobust
+    from .losses import Charbonnier as Charbonnier
+    from .losses import Huber as Huber
     from .losses import photometric_residuals as photometric_residuals
     from .pyramid import default_levels as default_levels
     from .pyramid import gaussian_pyramid as gaussian_pyramid
@@ -46,6 +52,12 @@ if TYPE_CHECKING:  # the public names; at run time each is imported on first use
 __version__ = "0.1.0"
 
 __all__ = [
+    "SSD",
+    "ZNCC",
+    "AbstractLoss",
+    "AbstractRobust",
+    "Charbonnier",
+    "Huber",
     "NormalEquationsLevenbergMarquardt",
     "RansacResult",
     "RefineResult",

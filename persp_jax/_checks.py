@@ -209,25 +209,21 @@ def check_choice(value, name: str, choices: tuple):
     return value
 
 
-def check_pixel_arrays(*, template, warped, mask, valid, robust_scale):
-    """The arrays of a per-pixel loss, checked: `template` and `warped` `(N, C)` of one shape,
-    `mask` and `valid` `(N,)`, `robust_scale` a real scalar (it may be traced). Returned as JAX
-    arrays, integers and bools promoted to the default float dtype."""
+def check_pixel_arrays(*, template, warped, mask, valid):
+    """The arrays of a photometric loss, checked: `template` and `warped` of one shape, `(N, C)`
+    or `(h, w, C)`, and `mask` and `valid` of the template's shape less its channel axis.
+    Returned as JAX arrays, integers and bools promoted to the default float dtype."""
     arrays = {"template": template, "warped": warped, "mask": mask, "valid": valid}
     arrays = {k: jnp.asarray(as_array(v, k, allow_bool=k in ("mask", "valid")))
               for k, v in arrays.items()}
     t = arrays["template"]
-    if t.ndim != 2:
-        raise ValueError(f"`template` must have shape (N, C), got shape {t.shape}")
-    n = t.shape[0]
-    expected = {"warped": t.shape, "mask": (n,), "valid": (n,)}
+    if t.ndim not in (2, 3):
+        raise ValueError(f"`template` must have shape (N, C) or (h, w, C), got shape {t.shape}")
+    expected = {"warped": t.shape, "mask": t.shape[:-1], "valid": t.shape[:-1]}
     for k, shape in expected.items():
         if arrays[k].shape != shape:
             raise ValueError(f"`{k}` must have shape {shape} (`template` is {t.shape}), got shape "
                              f"{arrays[k].shape}")
-    scale = as_array(robust_scale, "robust_scale")
-    if np.ndim(scale) != 0:
-        raise ValueError(f"`robust_scale` must be a scalar, got shape {np.shape(scale)}")
     return tuple(a if jnp.issubdtype(a.dtype, jnp.floating)
                  else a.astype(compute_dtype(a.dtype)[0]) for a in arrays.values())
 
