@@ -28,9 +28,9 @@ from .synthesis import paper_matrix as paper_matrix
 from .synthesis import quad_to_quad as quad_to_quad
 from .synthesis import quad_to_square as quad_to_square
 from .synthesis import square_to_quad as square_to_quad
+from .synthesis import template_corners as template_corners
 from .synthesis import transform_points as transform_points
 from .warp import rectify as rectify
-from .warp import template_corners as template_corners
 from .warp import warp_perspective as warp_perspective
 
 __version__ = "0.1.0"

@@ -6,6 +6,8 @@ under `jax.jit` and raises readable `ValueError`/`TypeError`s naming the argumen
 
 from __future__ import annotations
 
+import operator
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -117,3 +119,19 @@ def widened_call(fn, *arrays: Array):
         )
 
     return precise(*arrays)
+
+
+def check_out_shape(out_shape) -> tuple[int, int]:
+    """Check `out_shape` is two positive ints `(height, width)` and return them."""
+    try:
+        dims = tuple(out_shape)
+        ok = len(dims) == 2 and all(
+            not isinstance(d, bool) and operator.index(d) > 0 for d in dims
+        )
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"`out_shape` must be two positive ints (height, width), got {out_shape!r}"
+        )
+    return int(dims[0]), int(dims[1])

@@ -65,8 +65,7 @@ from .losses import (
 )
 from .pyramid import blur_axes, from_level, to_level
 from .sampling import sample, sample_with_gradient
-from .synthesis import quad_to_quad, transform_points
-from .warp import template_corners
+from .synthesis import quad_to_quad, template_corners, transform_points
 
 # Width, in level pixels, of the ramp over which a sample's weight falls from 1 to 0 as it
 # approaches the border of the image (the line through the outermost pixel centres).

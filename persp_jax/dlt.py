@@ -50,7 +50,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float
 
 from ._checks import as_points, broadcast_batch, check_trailing, compute_dtype, widened_call
-from .synthesis import Mat3, _finish, _matmul, _unstack
+from ._mat3 import Mat3, finish, matmul, unstack
 
 __all__ = ["check_correspondences", "homography_from_points"]
 
@@ -188,9 +188,9 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
         # exact-looking data whose homography is still not unique (a safety net for the above)
         undetermined=eigenvalues[..., 1] <= tolerance * eigenvalues[..., -1],
     )
-    h = _unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
-    h = _matmul(dst_inverse, _matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
-    return _finish(h, diagnosis.any(), eps), diagnosis
+    h = unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
+    h = matmul(dst_inverse, matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
+    return finish(h, diagnosis.any(), eps), diagnosis
 
 
 def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:

@@ -41,8 +41,7 @@ from .pyramid import (
     pyr_down,
     to_level,
 )
-from .synthesis import quad_to_quad
-from .warp import template_corners
+from .synthesis import quad_to_quad, template_corners
 
 __all__ = ["RefineResult", "default_solver", "refine_corners"]
 

@@ -38,9 +38,11 @@ from ._checks import (
     as_points,
     broadcast_batch,
     check_choice,
+    check_out_shape,
     compute_dtype,
     widened_call,
 )
+from ._mat3 import ZERO_EPS_FACTOR, Mat3, add_all, adj, finish, matmul, mul, stack, unstack
 
 __all__ = [
     "adjugate",
@@ -53,75 +55,13 @@ __all__ = [
     "quad_to_quad",
     "quad_to_square",
     "square_to_quad",
+    "template_corners",
     "transform_points",
 ]
-
-# What counts as zero at the precision of the input, in units of its dtype's machine epsilon: a
-# doubled triangle area relative to the quad's squared size (three corners collinear), and H[2, 2]
-# relative to the largest entry of H (a homography that sends the origin to infinity).
-_ZERO_EPS_FACTOR = 64.0
 
 # Corners 1, 2, 3 of the unit square, relative to corner 0: they stand in for a degenerate quad, so
 # that the arithmetic downstream (and its gradient) stays finite.
 _SAFE_POINTS = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
-
-
-# ---------------------------------------------------------------------------------------------
-# Small 3x3 algebra, on matrices held as nested tuples of `(...)` arrays. Written out entry by
-# entry, XLA sees plain elementwise arithmetic it can fuse; batched `(..., 3, 3)` matmuls and
-# stacks would each be a separate, much slower, pass over memory. The Python int `0` marks a
-# structural zero (the closed forms below have several): `_mul` and `_matmul` skip it, which
-# XLA cannot do itself for floats (`x * 0.0` is not `0.0` when `x` is Inf or NaN).
-# ---------------------------------------------------------------------------------------------
-
-Mat3 = tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], tuple[Array, Array, Array]]
-
-
-def _unstack(m: Array) -> Mat3:
-    return tuple(tuple(m[..., i, j] for j in range(3)) for i in range(3))  # type: ignore[return-value]
-
-
-def _stack(m: Mat3) -> Array:
-    shape = jnp.broadcast_shapes(*(jnp.shape(v) for row in m for v in row))
-    dtype = jnp.result_type(*(v for row in m for v in row))
-    rows = [jnp.stack([jnp.broadcast_to(jnp.asarray(v, dtype), shape) for v in row], axis=-1)
-            for row in m]
-    return jnp.stack(rows, axis=-2)
-
-
-def _mul(a, b):
-    """`a * b`, skipping the structural zero `0` and the static scale `1.0`."""
-    if (isinstance(a, int) and a == 0) or (isinstance(b, int) and b == 0):
-        return 0
-    if isinstance(a, float) and a == 1.0:
-        return b
-    return a if isinstance(b, float) and b == 1.0 else a * b
-
-
-def _sum(terms):
-    terms = [t for t in terms if not (isinstance(t, int) and t == 0)]
-    return functools.reduce(lambda a, b: a + b, terms) if terms else 0
-
-
-def _det2(a, b, c, d):
-    """`a d - b c`, skipping structural zeros."""
-    ad, bc = _mul(a, d), _mul(b, c)
-    return ad if isinstance(bc, int) else _sum((ad, -bc))
-
-
-def _adj(m: Mat3) -> Mat3:
-    (a, b, c), (d, e, f), (g, h, i) = m
-    return (
-        (_det2(e, f, h, i), _det2(c, b, i, h), _det2(b, c, e, f)),
-        (_det2(f, d, i, g), _det2(a, c, g, i), _det2(c, a, f, d)),
-        (_det2(d, e, g, h), _det2(b, a, h, g), _det2(a, b, d, e)),
-    )
-
-
-def _matmul(p: Mat3, q: Mat3) -> Mat3:
-    return tuple(
-        tuple(_sum(_mul(p[i][k], q[k][j]) for k in range(3)) for j in range(3)) for i in range(3)
-    )  # type: ignore[return-value]
 
 
 def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
@@ -138,7 +78,7 @@ def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3
     """
     m = as_matrix3(matrix, "matrix")
     dtype, out_dtype = compute_dtype(m.dtype)
-    return _stack(_adj(_unstack(m.astype(dtype)))).astype(out_dtype)
+    return stack(adj(unstack(m.astype(dtype)))).astype(out_dtype)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -181,9 +121,9 @@ class _Conditioned:
         # making a separate pass over the batch for every coordinate
         relative = quad[..., 1:, :] - quad[..., :1, :]
         corners = [(relative[..., k, 0], relative[..., k, 1]) for k in range(3)]
-        size2 = _sum(x * x + y * y for x, y in corners)
+        size2 = add_all(x * x + y * y for x, y in corners)
         # NaN and Inf make every comparison False, so `ok` needs no separate isfinite pass.
-        threshold = _ZERO_EPS_FACTOR * eps * size2
+        threshold = ZERO_EPS_FACTOR * eps * size2
         self.areas = _doubled_areas(*corners)
         ok = functools.reduce(jnp.logical_and, [jnp.abs(a) > threshold for a in self.areas])
         if quad.dtype == jnp.float64:
@@ -197,7 +137,7 @@ class _Conditioned:
             inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
         # double where: the arithmetic downstream only ever sees a valid quad
         self.points: Quad = ((0, 0),) + tuple(
-            (jnp.where(ok, _mul(x, inv_scale), sx), jnp.where(ok, _mul(y, inv_scale), sy))
+            (jnp.where(ok, mul(x, inv_scale), sx), jnp.where(ok, mul(y, inv_scale), sy))
             for (x, y), (sx, sy) in zip(corners, _SAFE_POINTS, strict=True)
         )
         self.centre = (jnp.where(ok, x0, 0.0), jnp.where(ok, y0, 0.0))
@@ -304,7 +244,7 @@ def _unit_square_to_quad(q: Quad) -> Mat3:
     a12 = c1 * den + a13 * y1
     a21 = b3 * den + a23 * x3
     a22 = c3 * den + a23 * y3
-    return (a11, a21, _mul(x0, den)), (a12, a22, _mul(y0, den)), (a13, a23, den)
+    return (a11, a21, mul(x0, den)), (a12, a22, mul(y0, den)), (a13, a23, den)
 
 
 def _denormalise(m: Mat3, src, dst) -> Mat3:
@@ -316,39 +256,18 @@ def _denormalise(m: Mat3, src, dst) -> Mat3:
     if dst is not None:
         s, (cx, cy) = dst.scale, dst.centre
         m = (
-            tuple(_sum((_mul(s, a), _mul(cx, w))) for a, w in zip(m[0], m[2], strict=True)),
-            tuple(_sum((_mul(s, a), _mul(cy, w))) for a, w in zip(m[1], m[2], strict=True)),
+            tuple(add_all((mul(s, a), mul(cx, w))) for a, w in zip(m[0], m[2], strict=True)),
+            tuple(add_all((mul(s, a), mul(cy, w))) for a, w in zip(m[1], m[2], strict=True)),
             m[2],
         )
     if src is not None:
         inv, (cx, cy) = src.inv_scale, src.centre
         m = tuple(
-            (_mul(r0, inv), _mul(r1, inv), _sum((r2, -_mul(_mul(r0, inv), cx),
-                                                 -_mul(_mul(r1, inv), cy))))
+            (mul(r0, inv), mul(r1, inv), add_all((r2, -mul(mul(r0, inv), cx),
+                                                    -mul(mul(r1, inv), cy))))
             for r0, r1, r2 in m
         )
     return m  # type: ignore[return-value]
-
-
-def _finish(m: Mat3, degenerate: Array, eps: float) -> Array:
-    """Stack `m` and scale it so that `H[2, 2] = 1`, or so that the largest entry is 1 where
-    `|H[2, 2]| <= 64·eps·max|H|` (zero at the precision of the input, whose dtype's machine
-    epsilon is `eps`: dividing by rounding noise would give a valid but absurdly scaled matrix);
-    the zero matrix where `degenerate`.
-
-    On the stacked `(..., 3, 3)` array, not entry by entry: XLA then materialises the nine entries
-    once, in one pass, for the max, the divisor and the product to read (entry by entry, every
-    entry got its own pass over the batch, recomputing the closed form: twice the time).
-    """
-    h = _stack(m)
-    h22 = h[..., 2, 2]
-    largest = jnp.max(jnp.abs(h), axis=(-2, -1))
-    usable = jnp.abs(h22) > _ZERO_EPS_FACTOR * eps * largest
-    # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
-    divisor = jnp.where(usable, h22, jnp.where(largest > jnp.finfo(h.dtype).tiny, largest, 1.0))
-    # a degenerate quad's stand-in matrix is finite, so a zero scale zeroes it, gradient included
-    scale = jnp.where(degenerate, 0.0, 1.0 / divisor)
-    return h * scale[..., None, None]
 
 
 def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
@@ -370,7 +289,7 @@ def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
     def synthesise(q):
         cond = _Conditioned(q, eps)
         h = _denormalise(_unit_square_to_quad(cond.points), None, cond)
-        return _finish(h, cond.degenerate, eps)
+        return finish(h, cond.degenerate, eps)
 
     return widened_call(synthesise, q).astype(out_dtype)
 
@@ -389,8 +308,8 @@ def quad_to_square(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
 
     def synthesise(q):
         cond = _Conditioned(q, eps)
-        m = _adj(_unit_square_to_quad(cond.points))
-        return _finish(_denormalise(m, cond, None), cond.degenerate, eps)
+        m = adj(_unit_square_to_quad(cond.points))
+        return finish(_denormalise(m, cond, None), cond.degenerate, eps)
 
     return widened_call(synthesise, q).astype(out_dtype)
 
@@ -450,10 +369,10 @@ def quad_to_quad(
     def synthesise(s, d):
         cs, cd = _Conditioned(s, eps), _Conditioned(d, eps)
         if method == "closed_form":
-            m = _matmul(_unit_square_to_quad(cd.points), _adj(_unit_square_to_quad(cs.points)))
+            m = matmul(_unit_square_to_quad(cd.points), adj(_unit_square_to_quad(cs.points)))
         else:
             m = _linear_solve_normalised(cs.points, cd.points)
-        return _finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps)
+        return finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps)
 
     return widened_call(synthesise, s, d).astype(out_dtype)
 
@@ -463,6 +382,18 @@ def get_perspective_transform(
 ) -> Float[Array, "*batch 3 3"]:
     """`quad_to_quad(src, dst)` under the name that OpenCV and kornia use for it."""
     return quad_to_quad(src, dst)
+
+
+def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4 2"]:
+    """The corners of an `(h, w)` template at pixel centres: `(0,0), (w-1,0), (w-1,h-1), (0,h-1)`.
+
+    The destination quad of `rectify` and of the refinement: `quad_to_quad(corners,
+    template_corners((h, w)))` maps a quad of an image onto an `(h, w)` template.
+
+    **Returns:** shape `(4, 2)`, `(x, y)` points, in `dtype`.
+    """
+    h, w = check_out_shape(out_shape)
+    return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,7 +23,6 @@ is then the padding's "nothing" value (0, or `fill_value`), finite, with zero gr
 
 from __future__ import annotations
 
-import operator
 from typing import Literal
 
 import jax
@@ -31,29 +30,14 @@ import jax.numpy as jnp
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Shaped
 
-from ._checks import as_matrix3, as_points, broadcast_batch, check_choice
+from ._checks import as_matrix3, as_points, broadcast_batch, check_choice, check_out_shape
 from .sampling import MODES, PADDINGS, sample, sampling_dtypes
-from .synthesis import adjugate, quad_to_quad
+from .synthesis import adjugate, quad_to_quad, template_corners
 
-__all__ = ["rectify", "template_corners", "warp_perspective"]
+__all__ = ["rectify", "warp_perspective"]
 
 # shape `broadcast(batch) + out_shape (+ (C,))`: jaxtyping allows one variadic dim per string
 Warped = Float[Array, "..."]
-
-
-def _check_out_shape(out_shape) -> tuple[int, int]:
-    try:
-        dims = tuple(out_shape)
-        ok = len(dims) == 2 and all(
-            not isinstance(d, bool) and operator.index(d) > 0 for d in dims
-        )
-    except TypeError:
-        ok = False
-    if not ok:
-        raise ValueError(
-            f"`out_shape` must be two positive ints (height, width), got {out_shape!r}"
-        )
-    return int(dims[0]), int(dims[1])
 
 
 def _check_image(image) -> Array:
@@ -66,15 +50,6 @@ def _check_image(image) -> Array:
             or img.dtype == jnp.bool_):
         raise TypeError(f"`image` must be a real floating or integer array, got dtype {img.dtype}")
     return img
-
-
-def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4 2"]:
-    """The corners of an `(h, w)` template at pixel centres: `(0,0), (w-1,0), (w-1,h-1), (0,h-1)`.
-
-    **Returns:** shape `(4, 2)`, `(x, y)` points, in `dtype`.
-    """
-    h, w = _check_out_shape(out_shape)
-    return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype)
 
 
 def _backproject(h: Array, front: Array, out_shape: tuple[int, int], dtype) -> tuple[Array, Array]:
@@ -132,7 +107,7 @@ def _broadcast_vmap(fn, batch: tuple[int, ...], *args: Array):
 
 def _warp(img, h, front, out_shape, channels_axis, mode, padding, fill_value, return_mask):
     """The shared body of `warp_perspective` and `rectify`, after the argument checks."""
-    out_shape = _check_out_shape(out_shape)
+    out_shape = check_out_shape(out_shape)
     check_choice(mode, "mode", MODES)
     check_choice(padding, "padding", PADDINGS)
     spatial = 3 if channels_axis else 2

@@ -132,8 +132,7 @@ def test_refinement_matches_optimistix_levenberg_marquardt():
     true = np.array([[12.0, 11.0], [35.0, 12.0], [34.0, 36.0], [11.0, 35.0]])
     ys, xs = np.mgrid[0:24, 0:24].astype(np.float64)
     from persp_jax.sampling import sample
-    from persp_jax.synthesis import quad_to_quad, transform_points
-    from persp_jax.warp import template_corners
+    from persp_jax.synthesis import quad_to_quad, template_corners, transform_points
     h = quad_to_quad(template_corners((24, 24), jnp.float64), jnp.asarray(true))
     points = transform_points(h, jnp.stack([xs.ravel(), ys.ravel()], -1))
     template = sample(image, points[:, 0], points[:, 1])[0].reshape(24, 24)

@@ -1,0 +1,91 @@
+"""3×3 matrices as nested tuples of `(...)`-shaped arrays: the algebra the closed forms and the DLT
+share.
+
+Written out entry by entry, XLA sees plain elementwise arithmetic it can fuse; batched
+`(..., 3, 3)` matmuls and stacks would each be a separate, much slower, pass over memory. The
+Python int `0` marks a structural zero (the closed forms have several): `mul` and `matmul` skip
+it, which XLA cannot do itself for floats (`x * 0.0` is not `0.0` when `x` is Inf or NaN); the
+Python float `1.0` marks a static unit scale, which `mul` skips too.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax.numpy as jnp
+from jax import Array
+
+# What counts as zero at the precision of the input, in units of its dtype's machine epsilon: a
+# doubled triangle area relative to the quad's squared size (three corners collinear), and H[2, 2]
+# relative to the largest entry of H (a homography that sends the origin to infinity).
+ZERO_EPS_FACTOR = 64.0
+
+Mat3 = tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], tuple[Array, Array, Array]]
+
+
+def unstack(m: Array) -> Mat3:
+    return tuple(tuple(m[..., i, j] for j in range(3)) for i in range(3))  # type: ignore[return-value]
+
+
+def stack(m: Mat3) -> Array:
+    shape = jnp.broadcast_shapes(*(jnp.shape(v) for row in m for v in row))
+    dtype = jnp.result_type(*(v for row in m for v in row))
+    rows = [jnp.stack([jnp.broadcast_to(jnp.asarray(v, dtype), shape) for v in row], axis=-1)
+            for row in m]
+    return jnp.stack(rows, axis=-2)
+
+
+def mul(a, b):
+    """`a * b`, skipping the structural zero `0` and the static scale `1.0`."""
+    if (isinstance(a, int) and a == 0) or (isinstance(b, int) and b == 0):
+        return 0
+    if isinstance(a, float) and a == 1.0:
+        return b
+    return a if isinstance(b, float) and b == 1.0 else a * b
+
+
+def add_all(terms):
+    terms = [t for t in terms if not (isinstance(t, int) and t == 0)]
+    return functools.reduce(lambda a, b: a + b, terms) if terms else 0
+
+
+def det2(a, b, c, d):
+    """`a d - b c`, skipping structural zeros."""
+    ad, bc = mul(a, d), mul(b, c)
+    return ad if isinstance(bc, int) else add_all((ad, -bc))
+
+
+def adj(m: Mat3) -> Mat3:
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return (
+        (det2(e, f, h, i), det2(c, b, i, h), det2(b, c, e, f)),
+        (det2(f, d, i, g), det2(a, c, g, i), det2(c, a, f, d)),
+        (det2(d, e, g, h), det2(b, a, h, g), det2(a, b, d, e)),
+    )
+
+
+def matmul(p: Mat3, q: Mat3) -> Mat3:
+    return tuple(
+        tuple(add_all(mul(p[i][k], q[k][j]) for k in range(3)) for j in range(3)) for i in range(3)
+    )  # type: ignore[return-value]
+
+
+def finish(m: Mat3, degenerate: Array, eps: float) -> Array:
+    """Stack `m` and scale it so that `H[2, 2] = 1`, or so that the largest entry is 1 where
+    `|H[2, 2]| <= 64·eps·max|H|` (zero at the precision of the input, whose dtype's machine
+    epsilon is `eps`: dividing by rounding noise would give a valid but absurdly scaled matrix);
+    the zero matrix where `degenerate`.
+
+    On the stacked `(..., 3, 3)` array, not entry by entry: XLA then materialises the nine entries
+    once, in one pass, for the max, the divisor and the product to read (entry by entry, every
+    entry got its own pass over the batch, recomputing the closed form: twice the time).
+    """
+    h = stack(m)
+    h22 = h[..., 2, 2]
+    largest = jnp.max(jnp.abs(h), axis=(-2, -1))
+    usable = jnp.abs(h22) > ZERO_EPS_FACTOR * eps * largest
+    # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
+    divisor = jnp.where(usable, h22, jnp.where(largest > jnp.finfo(h.dtype).tiny, largest, 1.0))
+    # a degenerate quad's stand-in matrix is finite, so a zero scale zeroes it, gradient included
+    scale = jnp.where(degenerate, 0.0, 1.0 / divisor)
+    return h * scale[..., None, None]
