@@ -10,15 +10,32 @@ The inverse map is applied as `adj(H)`, the adjugate (no inversion, defined for 
 evaluated per output pixel from the nine entries: no per-pixel matrices. Sampling, and all
 derivatives through it, are `sampling.sample`'s.
 
-**Points behind the camera.** A homography is a projective map: output pixels beyond the image of
-the source's line at infinity have pre-images on the far side of the source plane, where a plain
-divide "wraps around" and samples the image a second time, mirrored (OpenCV and kornia do this).
-Here such pixels are invalid. The source side that counts as in front is the side of a reference
-point — the source image's centre for `warp_perspective`, the quad's centroid for `rectify` — so
-that `H` and `-H` warp the same way: an output pixel `q` is valid when its pre-image `p` satisfies
-`sign((H p)₃) = sign((H c)₃)` for the reference point `c`. If `(H c)₃ = 0` or `det H = 0` (e.g. the
-zero matrix that synthesis returns for a degenerate quad), every output pixel is invalid; the output
-is then the padding's "nothing" value (0, or `fill_value`), finite, with zero gradient.
+**Points behind the camera.** Each output pixel `q = (x, y, 1)` has one source point: with
+`p̃ = adj(H) q` and `w(q) = p̃₃`, it is `p = (p̃₁/w, p̃₂/w)`, and `H (p, 1) = (det H / w(q)) q`.
+The source plane's horizon, the line `(H (u, v, 1))₃ = 0` that `H` sends to infinity, splits the
+source plane in two; the source points on one side are in front of the camera, those on the
+other behind it, seen mirrored beyond the output's horizon (the "wrap-around" of a plain divide,
+which OpenCV and kornia sample). Which side is in front cannot be read from the sign of `H`: a
+homography is defined up to scale, `H` and `-H` are the same map, and a matrix normalised to
+`H[2, 2] = 1` puts the source origin in front whether it is or not. So the convention here is
+that the side in front is the side that more output pixels see inside the image (the
+rectangle of source pixel centres): in terms of the output, the pixels with
+`sign(w(q)) = s` are in front, `s = ±1` chosen by the count; for a source point `p`, it is in
+front when `(H (p, 1))₃` has the sign `s · sign(det H)`. Ties go to the side more output pixels
+see at all, then to `s = +1`. The counts are taken in closed form, row by row (a pixel exactly on
+the image's border may count on either side, which can only decide a near-tie).
+
+This never blanks a valid warp: when every output pixel that sees the image sees it from one side
+(the cases where OpenCV and kornia show no mirrored copy), all of them are sampled, whatever the
+sign of `H` and wherever the image's centre lands. When both sides are in view, the side seen
+more is sampled and the other masked; `behind_camera="sample"` samples every pixel, as OpenCV
+does.
+`rectify` follows the same rule, under which the quad is always in front for a convex quad (the
+whole output sees it from one side). Pixels with `|w|` within rounding of 0 are invalid. If
+`det H = 0` or `H` has a NaN or Inf entry (e.g. the zero matrix that synthesis returns for a
+degenerate quad), every output pixel is invalid; the output is then the padding's "nothing"
+value (0, or `fill_value`), finite, with zero gradient. `H` is rescaled to unit size first (a
+constant, so gradients are exact), so a huge or tiny finite scale of `H` changes nothing.
 """
 
 from __future__ import annotations
@@ -34,7 +51,10 @@ from ._checks import as_matrix3, as_points, broadcast_batch, check_choice, check
 from .sampling import MODES, PADDINGS, sample, sampling_dtypes
 from .synthesis import adjugate, quad_to_quad, template_corners
 
-__all__ = ["rectify", "warp_perspective"]
+__all__ = ["BEHIND_CAMERA", "rectify", "warp_perspective"]
+
+BEHIND_CAMERA = ("mask", "sample")
+BehindCamera = Literal["mask", "sample"]
 
 # shape `broadcast(batch) + out_shape (+ (C,))`: jaxtyping allows one variadic dim per string
 Warped = Float[Array, "..."]
@@ -52,38 +72,96 @@ def _check_image(image) -> Array:
     return img
 
 
-def _backproject(h: Array, front: Array, out_shape: tuple[int, int], dtype) -> tuple[Array, Array]:
+def _backproject(h: Array, source_shape: tuple[int, int], out_shape: tuple[int, int],
+                 behind_camera: str, dtype) -> tuple[Array, Array]:
     """Source coordinates `(u, v)` of every output pixel, shape `out_shape`; +Inf where invalid.
 
-    `h` is one `(3, 3)` matrix and `front` one `(2,)` source point on the side counted as in
-    front. The infinities are constants put in by `where` (never produced by arithmetic), so they
-    carry no gradient; `sample` reads non-finite coordinates as invalid. (Inf, not NaN, so that
-    `jax_debug_nans` stays quiet.)
+    `h` is one `(3, 3)` matrix; `source_shape` the `(height, width)` of the image sampled. The
+    back-projection `adj(H) q` of an output pixel `q` has third entry `w(q)`; the pixels with
+    `w > 0` and those with `w < 0` see the two sides of the source plane's horizon, and the side
+    counted as in front is the one that more output pixels see inside the source image (ties:
+    the one more output pixels see at all; then `w > 0`). With `behind_camera="sample"` both
+    sides are sampled. `det H = 0` or `|w|` within rounding of 0 are invalid. The infinities
+    are constants put in by `where` (never produced by arithmetic), so they carry no gradient;
+    `sample` reads non-finite coordinates as invalid. (Inf, not NaN, so that `jax_debug_nans`
+    stays quiet.)
     """
+    # H and adj(H) are homogeneous: their scales change no coordinate, so constant rescalings to
+    # unit size (which keep adj(H) from overflowing, the validity threshold and the derivative
+    # 1/w² in range) leave every gradient exact. An H with a NaN/Inf entry, the zero matrix, or
+    # det H = 0 becomes the zero map: all pixels invalid, finite, zero gradient (double where:
+    # the cotangent of a NaN entry is a selected zero, never 0·NaN).
+    h_scale = jax.lax.stop_gradient(jnp.max(jnp.abs(h)))
+    h_ok = jnp.isfinite(h_scale) & (h_scale > 0)
+    h = jnp.where(h_ok, h, 0.0) / jnp.where(h_ok, h_scale, 1.0)
     adj = adjugate(h)
-    # Orientation: (H p)_3 at the front point, times det H, fixes which sign of the back-projected
-    # w means "in front" (adj(H) q = det(H) / (H p)_3 · p for q ∝ H p).
     det = h[0, 0] * adj[0, 0] + h[0, 1] * adj[1, 0] + h[0, 2] * adj[2, 0]
-    lam = h[2, 0] * front[0] + h[2, 1] * front[1] + h[2, 2]
-    orientation = jax.lax.stop_gradient(jnp.sign(det) * jnp.sign(lam))
-    # adj(H) is homogeneous: its scale changes no coordinate, so a constant rescaling to unit size
-    # (which keeps the validity threshold and the derivative 1/w² in range) leaves every gradient
-    # exact.
     scale = jax.lax.stop_gradient(jnp.max(jnp.abs(adj)))
-    m = adj * (orientation / jnp.where(scale > 0, scale, 1.0))
+    usable = jax.lax.stop_gradient((scale > 0) & (det != 0))
+    m = jnp.where(usable, adj, 0.0) / jnp.where(usable, scale, 1.0)
     height, width = out_shape
     x = jnp.arange(width, dtype=dtype)[None, :]
     y = jnp.arange(height, dtype=dtype)[:, None]
     wx, wy, wz = m[2, 0] * x, m[2, 1] * y, m[2, 2]
     w = wx + wy + wz
-    in_front = w > jnp.finfo(dtype).eps * (jnp.abs(wx) + jnp.abs(wy) + jnp.abs(wz))
+    tol = jnp.finfo(dtype).eps * (jnp.abs(wx) + jnp.abs(wy) + jnp.abs(wz))
+    positive, negative = w > tol, w < -tol
     # double where: no 1/0 in the value or the gradient. One reciprocal rather than two divides:
     # XLA:CPU materialises each divide of the map in its own pass instead of fusing it into the
     # sampling loop (measured 1.3x faster warps)
-    r = 1 / jnp.where(in_front, w, 1.0)
+    r = 1 / jnp.where(positive | negative, w, 1.0)
     u = (m[0, 0] * x + m[0, 1] * y + m[0, 2]) * r
     v = (m[1, 0] * x + m[1, 1] * y + m[1, 2]) * r
-    return jnp.where(in_front, u, jnp.inf), jnp.where(in_front, v, jnp.inf)
+    if behind_camera == "sample":
+        valid = positive | negative
+    else:
+        valid = jnp.where(_front_is_positive(m, source_shape, out_shape), positive, negative)
+    return jnp.where(valid, u, jnp.inf), jnp.where(valid, v, jnp.inf)
+
+
+def _front_is_positive(m: Array, source_shape: tuple[int, int],
+                       out_shape: tuple[int, int]) -> Array:
+    """Whether the output pixels with `w > 0` (rather than `w < 0`) are in front, for the
+    normalised `m ∝ adj(H)`: the side with more output pixels whose source point is inside the
+    image (ties: more output pixels at all; then `w > 0`).
+
+    Counted row by row in closed form, not pixel by pixel (a pass over the output would cost as
+    much as a third of the warp): along output row `y`, `w`, `w·u` and `w·v` are linear in `x`, so
+    on the side `s·w > 0` the conditions `0 <= u <= W-1`, `0 <= v <= H-1` are five linear
+    inequalities in `x`, whose solutions are an interval; its integers in `[0, w_out - 1]` are the
+    row's count. Pixels exactly on an interval's end may be counted on either side: this only
+    decides near-ties.
+    """
+    src_height, src_width = source_shape
+    out_height, out_width = out_shape
+    m = jax.lax.stop_gradient(m)
+    y = jnp.arange(out_height, dtype=m.dtype)
+    a, b = m[2, 0], m[2, 1] * y + m[2, 2]  # w = a x + b along row y
+    c, d = m[0, 0], m[0, 1] * y + m[0, 2]  # w u = c x + d
+    e, f = m[1, 0], m[1, 1] * y + m[1, 2]  # w v = e x + f
+    width_u, width_v = src_width - 1, src_height - 1
+    inside = [(c, d), (width_u * a - c, width_u * b - d),
+              (e, f), (width_v * a - e, width_v * b - f)]
+
+    def count(constraints):
+        """Integers x in [0, out_width - 1], summed over rows, with α x + β >= 0 for all."""
+        lo, hi = jnp.zeros_like(y), jnp.full_like(y, out_width - 1)
+        for alpha, beta in constraints:
+            alpha = jnp.broadcast_to(alpha, y.shape)
+            safe = jnp.where(alpha != 0, alpha, 1.0)  # double where: no x/0
+            root = -beta / safe
+            lo = jnp.where(alpha > 0, jnp.maximum(lo, root), lo)
+            hi = jnp.where(alpha < 0, jnp.minimum(hi, root), hi)
+            hi = jnp.where((alpha == 0) & (beta < 0), -1.0, hi)  # no x at all
+        return jnp.sum(jnp.maximum(jnp.floor(hi) - jnp.ceil(lo) + 1, 0.0))
+
+    def flipped(constraints):
+        return [(-alpha, -beta) for alpha, beta in constraints]
+
+    front = [(a, b)]
+    in_pos, in_neg = count(front + inside), count(flipped(front + inside))
+    all_pos, all_neg = count(front), count(flipped(front))
+    return (in_pos > in_neg) | ((in_pos == in_neg) & (all_pos >= all_neg))
 
 
 def _broadcast_vmap(fn, batch: tuple[int, ...], *args: Array):
@@ -105,30 +183,29 @@ def _broadcast_vmap(fn, batch: tuple[int, ...], *args: Array):
     return jax.vmap(inner, in_axes=tuple(in_axes))(*squeezed)
 
 
-def _warp(img, h, front, out_shape, channels_axis, mode, padding, fill_value, return_mask):
+def _warp(img, h, out_shape, channels_axis, mode, padding, fill_value, behind_camera,
+          return_mask):
     """The shared body of `warp_perspective` and `rectify`, after the argument checks."""
     out_shape = check_out_shape(out_shape)
     check_choice(mode, "mode", MODES)
     check_choice(padding, "padding", PADDINGS)
+    check_choice(behind_camera, "behind_camera", BEHIND_CAMERA)
     spatial = 3 if channels_axis else 2
     image_batch = img.shape[: img.ndim - spatial]
     h_batch = h.shape[:-2]
     batch = broadcast_batch("image", image_batch, "H", h_batch)
     compute, _ = sampling_dtypes(img.dtype, h.dtype)
     h = h.astype(compute)
-    # not broadcast to the batch: size-1 axes go to vmap unbatched, and under explicit sharding
-    # a broadcast constant would be an unsharded batch axis beside the sharded ones
-    front = front.astype(compute)
+    source_shape = img.shape[img.ndim - spatial:][:2]
 
-    def one(image, hom, fr):
-        u, v = _backproject(hom, fr, out_shape, compute)
+    def one(image, hom):
+        u, v = _backproject(hom, source_shape, out_shape, behind_camera, compute)
         return sample(image, u, v, mode=mode, padding=padding, fill_value=fill_value)
 
     n = len(batch)
     img = img.reshape((1,) * (n - len(image_batch)) + img.shape)
     h = h.reshape((1,) * (n - len(h_batch)) + h.shape)
-    front = front.reshape((1,) * (n - (front.ndim - 1)) + front.shape)
-    out, valid = _broadcast_vmap(one, batch, img, h, front)
+    out, valid = _broadcast_vmap(one, batch, img, h)
     return (out, valid) if return_mask else out
 
 
@@ -140,6 +217,7 @@ def warp_perspective(
     mode: Literal["bilinear", "nearest", "bicubic"] = "bilinear",
     padding: Literal["zeros", "border", "reflection", "fill"] = "zeros",
     fill_value: float | Float[ArrayLike, " C"] = 0.0,
+    behind_camera: BehindCamera = "mask",
     return_mask: bool = False,
 ) -> Warped | tuple[Warped, Bool[Array, "*batch h w"]]:
     """Warp `image` by the homography `H`: `out[y, x] = image sampled at H⁻¹(x, y)`.
@@ -148,8 +226,9 @@ def warp_perspective(
     `quad_to_quad(src_corners, dst_corners)`, `cv2.getPerspectiveTransform`); pixel centres are
     integers. The numbers are those of `kornia.geometry.transform.warp_perspective(image, H,
     out_shape, align_corners=True)` and of an exact bilinear reference, and those of
-    `cv2.warpPerspective` up to its 1/32-px fixed-point rounding — except beyond the horizon,
-    which is invalid here (see the module docstring).
+    `cv2.warpPerspective` up to its 1/32-px fixed-point rounding — except for the pixels that
+    see the source plane from behind the camera, which are masked (see the module docstring,
+    and `behind_camera`).
 
     **Arguments:**
 
@@ -164,14 +243,21 @@ def warp_perspective(
     - `mode`: `"bilinear"`, `"nearest"` or `"bicubic"` (a = -0.75, as OpenCV and torch).
     - `padding`: `"zeros"`, `"border"`, `"reflection"` or `"fill"`, as in `sampling.sample`.
     - `fill_value`: for `"fill"`: a scalar or one value per channel.
+    - `behind_camera`: `"mask"` (default): output pixels whose source point is behind the camera
+      are invalid (the padding's "nothing" value). The side of the source plane in front is the
+      one that more output pixels see inside the image, so every pixel is sampled whenever all
+      of the image in view is on one side of the horizon; `"sample"`: sample those pixels too
+      (the mirrored copy beyond the horizon), as OpenCV and kornia do.
     - `return_mask`: also return the validity mask.
 
     **Returns:** `out`, shape `broadcast(batch) + out_shape (+ (C,))`; with `return_mask`, also
-    `mask`, bool, shape `broadcast(batch) + out_shape`: the pixel's pre-image is in front (see
-    above) and inside the rectangle of source pixel centres, `[0, W-1] × [0, H-1]`.
+    `mask`, bool, shape `broadcast(batch) + out_shape`: the pixel's pre-image is in front (or
+    `behind_camera="sample"`) and inside the rectangle of source pixel centres,
+    `[0, W-1] × [0, H-1]`.
 
     Differentiable w.r.t. `image` and `H` (so w.r.t. corners through `quad_to_quad`), in forward
-    and reverse mode, under `jit` and `vmap`; gradients are never NaN (see `sampling.sample`).
+    and reverse mode, under `jit` and `vmap`; gradients are never NaN (see `sampling.sample`):
+    an `H` with a NaN or Inf entry gives an all-invalid output and a zero gradient.
     Differentiating w.r.t. `H` alone does no scatter into the image.
 
     **Raises** at trace time: `ValueError` for an image of rank < 2, `H` not `(..., 3, 3)`,
@@ -180,9 +266,8 @@ def warp_perspective(
     """
     img = _check_image(image)
     h = as_matrix3(H, "H")
-    height, width = img.shape[-3:-1] if img.ndim >= 3 else img.shape
-    front = jnp.asarray([(width - 1) / 2, (height - 1) / 2])
-    return _warp(img, h, front, out_shape, img.ndim >= 3, mode, padding, fill_value, return_mask)
+    return _warp(img, h, out_shape, img.ndim >= 3, mode, padding, fill_value, behind_camera,
+                 return_mask)
 
 
 def rectify(
@@ -196,17 +281,18 @@ def rectify(
     Corner `k` of `quad` (top-left, top-right, bottom-right, bottom-left, as `(x, y)` pixel
     coordinates of `image`) goes to corner `k` of the output, at the pixel centres
     `(0, 0), (w-1, 0), (w-1, h-1), (0, h-1)` (`template_corners`). This is
-    `warp_perspective(image, quad_to_quad(quad, template_corners(out_shape)), out_shape)`, except
-    that the quad's centroid (not the image centre) decides which side of the source plane is in
-    front. A degenerate quad gives an all-invalid output (zero matrix, see the module docstring).
+    `warp_perspective(image, quad_to_quad(quad, template_corners(out_shape)), out_shape)`: the
+    whole output sees a convex quad from one side of the horizon, so it is never masked as
+    behind the camera. A degenerate quad gives an all-invalid output (zero matrix, see the module
+    docstring).
 
     **Arguments:** `image` as in `warp_perspective`; `quad`, shape `(..., 4, 2)`, batch dims
     broadcasting against the image's; `out_shape` `(h, w)`; `warp_kwargs`: `mode`, `padding`,
-    `fill_value`, `return_mask` of `warp_perspective`.
+    `fill_value`, `behind_camera`, `return_mask` of `warp_perspective`.
 
     **Returns:** as `warp_perspective`. Differentiable w.r.t. `image` and `quad`.
     """
-    unknown = set(warp_kwargs) - {"mode", "padding", "fill_value", "return_mask"}
+    unknown = set(warp_kwargs) - {"mode", "padding", "fill_value", "behind_camera", "return_mask"}
     if unknown:
         raise TypeError(f"rectify() got unexpected keyword arguments {sorted(unknown)}")
     img = _check_image(image)
@@ -214,8 +300,8 @@ def rectify(
     if not jnp.issubdtype(q.dtype, jnp.floating):
         q = q.astype(sampling_dtypes(img.dtype)[0])
     h = quad_to_quad(q, template_corners(out_shape, q.dtype))
-    front = jnp.mean(q, axis=-2)
-    options = {"mode": "bilinear", "padding": "zeros", "fill_value": 0.0, "return_mask": False}
+    options = {"mode": "bilinear", "padding": "zeros", "fill_value": 0.0,
+               "behind_camera": "mask", "return_mask": False}
     options.update(warp_kwargs)
-    return _warp(img, h, front, out_shape, img.ndim >= 3, **options)
+    return _warp(img, h, out_shape, img.ndim >= 3, **options)
 

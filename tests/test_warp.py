@@ -18,11 +18,13 @@ CORNERS = np.asarray(TEMPLATE) + RNG.normal(0, 1.0, (4, 2))
 H_PERSP = np.asarray(pj.quad_to_quad(TEMPLATE, CORNERS))
 
 
-@functools.partial(jax.jit, static_argnames=("out_shape", "mode", "padding", "return_mask"))
+@functools.partial(jax.jit, static_argnames=("out_shape", "mode", "padding", "behind_camera",
+                                             "return_mask"))
 def warp(image, h, out_shape, mode="bilinear", padding="zeros", fill_value=0.0,
-         return_mask=False):
+         behind_camera="mask", return_mask=False):
     return pj.warp_perspective(image, h, out_shape, mode=mode, padding=padding,
-                               fill_value=fill_value, return_mask=return_mask)
+                               fill_value=fill_value, behind_camera=behind_camera,
+                               return_mask=return_mask)
 
 
 def _translation(tx, ty):
@@ -113,31 +115,89 @@ def test_fill_padding_scalar_and_per_channel():
 
 
 # ---------------------------------------------------------------------------------------------
-# Validity: beyond the horizon, degenerate matrices, sign of H
+# Validity: the side of the horizon in front, degenerate matrices, sign of H
 # ---------------------------------------------------------------------------------------------
 
-# w = 1 - 0.1 u: the source column u = 10 (inside the 14-px-wide image) goes to infinity; source
-# points with u > 10 are behind the camera. They map to x = u / (1 - 0.1 u) < -10, shifted by 70
-# into the output: output columns x < 60 see them. A plain divide would sample them there
-# (wrapped around); here they are invalid.
-H_HORIZON = _translation(70, 0) @ np.array([[1.0, 0, 0], [0, 1, 0], [-0.1, 0, 1]])
+# w' = (H p)_3 = 1 - 0.1 u: the source column u = 10 (inside the 14-px-wide image) goes to
+# infinity. Source points with u < 10 are on one side of the horizon, those with u > 10 on the
+# other, seen mirrored (beyond the output's horizon x = shift - 10). A plain divide samples both.
+def _horizon_case(shift_x, shift_y, out_shape=(24, 100)):
+    h = _translation(shift_x, shift_y) @ np.array([[1.0, 0, 0], [0, 1, 0], [-0.1, 0, 1]])
+    ys, xs = np.mgrid[: out_shape[0], : out_shape[1]].astype(np.float64)
+    p = np.einsum("ij,jhw->ihw", np.linalg.inv(h), np.stack([xs, ys, np.ones_like(xs)]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = p[0] / p[2], p[1] / p[2]  # the pre-image of each output pixel, on either side
+    seen = (u >= 0) & (u <= 13) & (v >= 0) & (v <= 11)
+    return h, seen & (u < 10), seen & (u > 10)
 
 
+@pytest.mark.parametrize("shift,front_side", [((60.25, 6.25), "near"), ((90.25, 12.25), "far")])
 @pytest.mark.parametrize("padding", ["zeros", "border", "reflection", "fill"])
-def test_behind_camera_is_invalid_not_wrapped(padding):
-    out, mask = warp(IMAGE, H_HORIZON, (12, 100), padding=padding, fill_value=7.0,
-                     return_mask=True)
-    x = np.arange(100) - 70.0
-    with np.errstate(divide="ignore"):
-        u = x / (1 + 0.1 * x)  # the wrapped-around pre-image, in the image for x < -10 - 10/1.3
-    behind = x <= -10
-    assert ((u >= 0) & (u <= 13) & behind).sum() > 10
-    np.testing.assert_array_equal(mask, np.broadcast_to((u >= 0) & (u <= 13) & ~behind, mask.shape))
-    assert np.isfinite(out).all()
-    nothing = 7.0 if padding == "fill" else 0.0
-    np.testing.assert_allclose(out[:, behind], nothing)
-    front = ~behind & (u >= 0)
-    np.testing.assert_allclose(out[:, front], warp(IMAGE, H_HORIZON, (12, 100))[:, front])
+def test_the_side_more_pixels_see_is_sampled_the_other_masked(shift, front_side, padding):
+    """Both sides of the horizon are in view: the side from which more output pixels see the
+    image is in front (near the origin for shift (60.25, 6.25): 648 pixels against 119; the far,
+    mirrored side for (90.25, 12.25): 611 against 99; the same for -H). The other side is masked,
+    with the padding's "nothing" value; `behind_camera="sample"` samples both, as OpenCV does."""
+    h, near, far = _horizon_case(*shift)
+    front, behind = (near, far) if front_side == "near" else (far, near)
+    assert front.sum() > behind.sum() > 90
+    both, mask_both = warp(IMAGE, h, (24, 100), padding=padding, fill_value=7.0,
+                           behind_camera="sample", return_mask=True)
+    np.testing.assert_array_equal(mask_both, near | far)
+    for sign in (1, -1):
+        out, mask = warp(IMAGE, sign * h, (24, 100), padding=padding, fill_value=7.0,
+                         return_mask=True)
+        np.testing.assert_array_equal(mask, front)
+        assert np.isfinite(out).all()
+        np.testing.assert_allclose(out[behind], 7.0 if padding == "fill" else 0.0)
+        np.testing.assert_allclose(out[front], both[front], atol=1e-14)
+
+
+def test_horizon_through_the_image_centre_blanks_nothing():
+    """The image centre is beyond the horizon, yet every output pixel sees a source point inside
+    the image, in front: all of them are sampled (as OpenCV and kornia do)."""
+    img = RNG.random((64, 128))
+    h = np.array([[1.0, 0, 0], [0, 1, 0], [-0.05, 0, 1]])
+    out, mask = warp(img, h, (64, 128), return_mask=True)
+    assert mask.all()
+    ys, xs = np.mgrid[:64, :128].astype(np.float64)
+    w = 1 + 0.05 * xs  # H⁻¹ = [[1, 0, 0], [0, 1, 0], [0.05, 0, 1]]
+    u, v = xs / w, ys / w
+    u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - u0, v - v0
+    pad = np.pad(img, ((0, 1), (0, 1)))
+    expected = ((1 - fv) * ((1 - fu) * pad[v0, u0] + fu * pad[v0, u0 + 1])
+                + fv * ((1 - fu) * pad[v0 + 1, u0] + fu * pad[v0 + 1, u0 + 1]))
+    np.testing.assert_allclose(out, expected, atol=1e-12)
+    np.testing.assert_allclose(warp(img, -h, (64, 128)), out)
+
+
+def test_front_side_counts_match_a_pixel_by_pixel_count():
+    """The closed-form row-by-row count that picks the side in front agrees with counting every
+    output pixel, over random strong perspectives (the horizon across the image or not)."""
+    from persp_jax.warp import _front_is_positive
+
+    rng = np.random.default_rng(5)
+    source, out_shape = (20, 30), (25, 35)
+    ys, xs = np.mgrid[: out_shape[0], : out_shape[1]].astype(np.float64)
+    decided = jax.jit(lambda m: _front_is_positive(m, source, out_shape))
+    checked = 0
+    for _ in range(200):
+        m = rng.normal(size=(3, 3))
+        m[2] *= rng.choice([0.01, 0.1, 1.0])
+        m[:2, 2] *= 20
+        q = np.stack([xs, ys, np.ones_like(xs)])
+        p = np.einsum("ij,jhw->ihw", m, q)
+        u, v = p[0] / p[2], p[1] / p[2]
+        inside = (u >= 0) & (u <= source[1] - 1) & (v >= 0) & (v <= source[0] - 1)
+        counts = [(inside & (p[2] > 0)).sum(), (inside & (p[2] < 0)).sum()]
+        totals = [(p[2] > 0).sum(), (p[2] < 0).sum()]
+        if abs(counts[0] - counts[1]) <= 2 and counts[0] + counts[1] > 0:
+            continue  # a near-tie: a pixel on an interval's end may count on either side
+        checked += counts[0] + counts[1] > 0
+        expected = counts[0] > counts[1] or (counts[0] == counts[1] and totals[0] >= totals[1])
+        assert bool(decided(m)) == expected, (m, counts, totals)
+    assert checked > 60
 
 
 def test_sign_of_h_does_not_matter():
