@@ -122,3 +122,101 @@ def test_corner_gradient_matches_kornia_autograd():
     np.testing.assert_allclose(float(our_loss), float(torch_loss.detach()), rtol=1e-10)
     np.testing.assert_allclose(ours, expected, rtol=1e-7, atol=1e-12)
     assert np.abs(expected).max() > 1e-4
+
+
+# ---------------------------------------------------------------------------------------------
+# Which side of the horizon is sampled, against kornia and OpenCV
+# ---------------------------------------------------------------------------------------------
+
+SMALL = ASTRONAUT[20:52, 30:78]  # (32, 48, 3)
+FAMILY_OUT = (40, 44)
+
+
+def _sides_seen(h, image_shape, out_shape):
+    """Per output pixel: the sign of w = (adj(H) q)_3; whether its source point (on either side)
+    is inside the image (`seen`); and whether it is clear of the image's border by 1e-6 px
+    (`clear`, where a mask can be compared without rounding deciding it)."""
+    ys, xs = np.mgrid[: out_shape[0], : out_shape[1]].astype(np.float64)
+    p = np.einsum("ij,jhw->ihw", np.linalg.inv(h) * np.linalg.det(h),
+                  np.stack([xs, ys, np.ones_like(xs)]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = p[0] / p[2], p[1] / p[2]
+    h_img, w_img = image_shape
+    seen = (u >= 0) & (u <= w_img - 1) & (v >= 0) & (v <= h_img - 1)
+    distance = np.minimum(np.minimum(np.abs(u), np.abs(u - (w_img - 1))),
+                          np.minimum(np.abs(v), np.abs(v - (h_img - 1))))
+    return np.sign(p[2]), seen, ~(distance < 1e-6)
+
+
+def _horizon_family():
+    """(name, H): strong random perspectives of the image's rectangle; horizons across the
+    source image, with the output frame seeing one side of it or both; horizons outside it. Each
+    also as -H. Drawn at random and kept by what the output sees (numpy's own count)."""
+    rng = np.random.default_rng(21)
+    h_img, w_img = SMALL.shape[:2]
+    corners = np.array([[0.0, 0], [w_img - 1, 0], [w_img - 1, h_img - 1], [0, h_img - 1]])
+    family = []
+    for k in range(6):  # strong perspective: corners moved by up to 45 % of the size
+        dst = corners + rng.uniform(-0.45, 0.45, (4, 2)) * [w_img, h_img]
+        family.append((f"strong{k}", np.array(pj.quad_to_quad(corners, dst))))
+    wanted = {"across, one side seen": 6, "across, both sides seen": 6}
+    while any(wanted.values()):
+        angle = rng.uniform(0, 2 * np.pi)
+        n = np.array([np.cos(angle), np.sin(angle)])
+        through = rng.uniform([4, 4], [w_img - 5, h_img - 5])
+        h = np.eye(3)
+        h[2] = rng.choice([0.05, 0.2]) * np.concatenate([n, [-n @ through]])
+        h[:2, 2] = rng.uniform(-80, 80, 2)
+        side, seen, _ = _sides_seen(h, (h_img, w_img), FAMILY_OUT)
+        counts = [(seen & (side == s)).sum() for s in (1, -1)]
+        kind = "across, both sides seen" if min(counts) > 20 else "across, one side seen"
+        if max(counts) > 50 and (min(counts) == 0 or min(counts) > 20) and wanted[kind]:
+            wanted[kind] -= 1
+            family.append((f"{kind} {wanted[kind]}", h))
+    for k in range(4):  # the horizon outside the image
+        h = np.eye(3)
+        h[2, :2] = rng.uniform(-0.01, 0.01, 2)
+        h[:2, 2] = rng.uniform(-5, 5, 2)
+        family.append((f"outside{k}", h))
+    return [(name, sign * h) for name, h in family for sign in (1.0, -1.0)]
+
+
+def test_horizon_family_matches_kornia_and_opencv():
+    """Over the family: where every pixel that sees the image sees it from one side, the mask
+    is exactly those pixels and the values are kornia's (float64) and OpenCV's (within its
+    1/32-px rounding); where both sides are seen, the side more pixels see is sampled (as
+    kornia) and the other is zero; `behind_camera="sample"` is kornia everywhere."""
+    family = _horizon_family()
+    hs = np.stack([h for _, h in family])
+    warp = jax.jit(lambda img, h, bc: pj.warp_perspective(img, h, FAMILY_OUT, behind_camera=bc,
+                                                          return_mask=True), static_argnums=2)
+    ours, mask = map(np.asarray, warp(SMALL, hs, "mask"))
+    sampled, _ = map(np.asarray, warp(SMALL, hs, "sample"))
+    img = torch.from_numpy(np.ascontiguousarray(SMALL.transpose(2, 0, 1)))[None]
+    expected = kornia.geometry.transform.warp_perspective(
+        img.expand(len(family), -1, -1, -1), torch.from_numpy(hs), FAMILY_OUT,
+        align_corners=True).numpy().transpose(0, 2, 3, 1)
+    small32 = SMALL.astype(np.float32)
+    step = max(np.abs(np.diff(small32, axis=0)).max(), np.abs(np.diff(small32, axis=1)).max())
+    kinds = {"one side": 0, "both sides": 0}
+    for k, (name, h) in enumerate(family):
+        side, seen, clear = _sides_seen(h, SMALL.shape[:2], FAMILY_OUT)
+        counts = {s: int((seen & (side == s)).sum()) for s in (1, -1)}
+        assert counts[1] + counts[-1] > 0, name
+        front = 1 if counts[1] >= counts[-1] else -1
+        kinds["both sides" if min(counts.values()) else "one side"] += 1
+        expected_mask = seen & (side == front)
+        np.testing.assert_array_equal(mask[k][clear], expected_mask[clear], err_msg=name)
+        np.testing.assert_allclose(sampled[k], expected[k], atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(ours[k][side == front], expected[k][side == front],
+                                   atol=1e-9, err_msg=name)
+        np.testing.assert_array_equal(ours[k][side == -front], 0.0, err_msg=name)
+        if not min(counts.values()):  # one side seen: nothing blanked; OpenCV agrees too
+            cv = cv2.warpPerspective(small32, h, FAMILY_OUT[::-1], flags=cv2.INTER_LINEAR,
+                                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            ours32 = np.asarray(pj.warp_perspective(small32, h.astype(np.float32), FAMILY_OUT))
+            # OpenCV's 1/32-px source coordinates: compare away from the image's border
+            interior = seen & clear
+            np.testing.assert_allclose(ours32[interior], cv[interior], atol=(2 / 64) * step + 1e-4,
+                                       err_msg=name)
+    assert kinds["one side"] >= 30 and kinds["both sides"] == 12, kinds
