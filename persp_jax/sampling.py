@@ -48,7 +48,8 @@ from jaxtyping import ArrayLike, Bool, Float, Shaped
 
 from ._checks import check_choice, compute_dtype
 
-__all__ = ["MODES", "PADDINGS", "sample", "sample_with_gradient", "sampling_dtypes"]
+__all__ = ["MODES", "PADDINGS", "image_is_finite", "sample", "sample_with_gradient",
+           "sampling_dtypes"]
 
 MODES = ("bilinear", "nearest", "bicubic")
 PADDINGS = ("zeros", "border", "reflection", "fill")
@@ -259,7 +260,8 @@ def _pixels(flat: Array, index: Array, channels: int, count: int = 1) -> Array:
     return run if count == 1 else run.reshape(index.shape + (count, channels))
 
 
-def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, derivative: bool):
+def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, derivative: bool,
+                 guard: bool = False):
     """Value (and d/dx, d/dy if `derivative`) of the interpolant of `image` (H, W, C) at (x, y).
 
     Any real `x`, `y` (see `_axis_taps`). Measured on XLA:CPU, the bilinear and nearest value is
@@ -267,6 +269,12 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     of `K·C` values or a whole window in one gather); bicubic, and the derivative pass (where XLA
     materialises the gathered taps for several loops), as `K` runs of `K·C` values.
     Shapes: x, y `S`; results `S + (C,)`.
+
+    With `guard`, a tap of weight 0 (outside the kernel's support: a window clipped into the
+    image, an integer coordinate) reads 0 rather than its pixel, and the derivatives are 0 where
+    the value is not finite: a non-finite pixel then reaches only the values that weigh it
+    (0·NaN is NaN). It costs selects on every tap, so callers guard only images that have a
+    non-finite pixel (`_interpolate_checked`).
     """
     tx = _axis_taps(x, image.shape[1], mode, padding, derivative)
     ty = _axis_taps(y, image.shape[0], mode, padding, derivative)
@@ -287,12 +295,20 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
         tap_rows = [[run[..., j, :] for j in range(k)] for run in runs]
     else:
         tap_rows = [[_pixels(flat, o, channels) for o in row] for row in offsets]  # K × K, S + (C,)
+    if guard:  # columns, then rows: a row of weight 0 may hold a non-finite tap too
+        tap_rows = [[jnp.where(w[..., None] != 0, t, 0.0)
+                     for w, t in zip(tx.weight, taps, strict=True)] for taps in tap_rows]
     rows = [_combine(tx.weight, taps) for taps in tap_rows]  # each S + (C,)
+    if guard:
+        rows = [jnp.where(w[..., None] != 0, r, 0.0) for w, r in zip(ty.weight, rows, strict=True)]
     value = _combine(ty.weight, rows)
     if not derivative:
         return value, None, None
     dvdx = _combine(ty.weight, [_combine(tx.dweight, taps) for taps in tap_rows])
     dvdy = _combine(ty.dweight, rows)
+    if guard:  # a loss that masks the non-finite values out then has a finite gradient
+        finite = jnp.isfinite(value)
+        dvdx, dvdy = jnp.where(finite, dvdx, 0.0), jnp.where(finite, dvdy, 0.0)
     # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
     # materialising the gathered taps for three separate loops (measured 1.3x faster)
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
@@ -309,9 +325,22 @@ def _combine(weights: list[Array], taps: list[Array]) -> Array:
 # ---------------------------------------------------------------------------------------------
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(3, 4))
-def _sample_core(image: Array, x: Array, y: Array, mode: str, padding: str) -> Array:
-    return _interpolate(image, x, y, mode, padding, derivative=False)[0]
+def _interpolate_checked(image, x, y, finite, mode, padding, derivative):
+    """`_interpolate`, guarded only where the image is not known to be finite: `finite` is a
+    Python bool (one path) or a traced bool (a `lax.cond`, whose outputs are the value and its
+    derivatives only, so that differentiating around it keeps no extra residuals)."""
+    def run(guard):
+        def interpolate(i, u, v):
+            return _interpolate(i, u, v, mode, padding, derivative, guard)
+        return interpolate
+    if isinstance(finite, bool):
+        return run(not finite)(image, x, y)
+    return jax.lax.cond(finite, run(False), run(True), image, x, y)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4, 5))
+def _sample_core(image: Array, x: Array, y: Array, finite, mode: str, padding: str) -> Array:
+    return _interpolate_checked(image, x, y, finite, mode, padding, derivative=False)[0]
 
 
 def _is_zero(t) -> bool:
@@ -319,10 +348,10 @@ def _is_zero(t) -> bool:
 
 
 def _sample_core_jvp(mode, padding, primals, tangents):
-    image, x, y = primals
-    t_image, t_x, t_y = tangents
+    image, x, y, finite = primals
+    t_image, t_x, t_y, _ = tangents
     wants_xy = mode != "nearest" and not (_is_zero(t_x) and _is_zero(t_y))
-    value, dvdx, dvdy = _interpolate(image, x, y, mode, padding, derivative=wants_xy)
+    value, dvdx, dvdy = _interpolate_checked(image, x, y, finite, mode, padding, wants_xy)
     t_out = jnp.zeros_like(value)
     if wants_xy:
         # channel by channel, not `dvdx * t_x[..., None]`: the transpose of that broadcast is a
@@ -331,7 +360,8 @@ def _sample_core_jvp(mode, padding, primals, tangents):
         terms = [_channel_products(d, t) for d, t in ((dvdx, t_x), (dvdy, t_y)) if not _is_zero(t)]
         t_out = t_out + functools.reduce(jnp.add, terms)
     if not _is_zero(t_image):
-        # linear in the image: JAX transposes this gather into a scatter-add
+        # linear in the image: JAX transposes this gather into a scatter-add (the weights are
+        # finite: no guard needed)
         t_out = t_out + _interpolate(t_image, x, y, mode, padding, derivative=False)[0]
     return value, t_out
 
@@ -341,6 +371,12 @@ _sample_core.defjvp(_sample_core_jvp, symbolic_zeros=True)
 
 def _channel_products(derivative: Array, tangent: Array) -> Array:
     return jnp.stack([derivative[..., c] * tangent for c in range(derivative.shape[-1])], axis=-1)
+
+
+def image_is_finite(image: Array) -> Array:
+    """A bool scalar, True only if every pixel of `image` (any shape) is finite: the sum is
+    (one cheap pass; a sum that overflows merely sends a finite image down the guarded path)."""
+    return jnp.isfinite(jnp.sum(image))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -356,6 +392,7 @@ def sample(
     mode: Mode = "bilinear",
     padding: Padding = "zeros",
     fill_value: float | Float[ArrayLike, " C"] = 0.0,
+    image_finite: bool | Bool[ArrayLike, ""] | None = None,
 ) -> tuple[Float[Array, "*S *C"], Bool[Array, "*S"]]:
     """Sample `image` at the real pixel coordinates `(x, y)`: differentiable, NaN-free.
 
@@ -377,6 +414,11 @@ def sample(
       `"zeros"` result plus `fill_value · (1 - Σ weights of the taps inside)`, as kornia's
       `padding_mode="fill"`.
     - `fill_value`: for `"fill"`: a scalar or one value per channel, shape `(C,)`.
+    - `image_finite`: whether every pixel of `image` is known to be finite (see "Non-finite
+      pixels"); None (default): found out here, by one pass over the image (`image_is_finite`).
+      A Python bool picks one path when traced; a wrong True lets a NaN spread. Under `jax.vmap`
+      over images, pass it for the whole batch (`jnp.all(jnp.isfinite(images))`, unbatched):
+      a batched predicate makes both of the paths below run.
 
     **Returns:** `(values, valid)`.
 
@@ -389,6 +431,14 @@ def sample(
     the padding's "nothing here" value (0, or `fill_value` for `"fill"`), with zero gradient.
     Huge finite coordinates are fine (clipped to a band where the value no longer changes; for
     `"reflection"` reflected into `[0, W-1]`, which gives the same value).
+
+    **Non-finite pixels.** A NaN or Inf pixel reaches only the values that weigh it (non-zero
+    interpolation weight): those are NaN (or ±Inf), every other value is what it would be with
+    any finite pixel there (a tap of weight 0 — a window clipped at the image's edge, an integer
+    coordinate — never multiplies it). The derivatives of a non-finite value w.r.t. `x, y` are 0,
+    so a loss that masks such values out (`jnp.where(jnp.isfinite(v), v, 0)`) has a finite
+    gradient. Images whose pixel sum is finite take a path without these guards (a `lax.cond`;
+    the guards cost selects on every tap).
 
     **Derivatives** (`jax.grad`, `jax.vjp`, `jax.jvp`, `jax.jacfwd`; `jax.jit`/`jax.vmap` work):
     w.r.t. `image`, exact (the sample is linear in the image); w.r.t. `x`, `y`, the derivative of
@@ -424,9 +474,12 @@ def sample(
     if padding == "fill":
         # Σ_inside w (img - fill) + fill = the zeros sample plus fill times the weight outside
         fill = _fill_vector(fill_value, img.shape[-1], dtype)
-        values = _sample_core(img - fill, x, y, mode, "zeros") + fill
+        shifted = img - fill
+        finite = image_is_finite(shifted) if image_finite is None else image_finite
+        values = _sample_core(shifted, x, y, finite, mode, "zeros") + fill
     else:
-        values = _sample_core(img, x, y, mode, padding)
+        finite = image_is_finite(img) if image_finite is None else image_finite
+        values = _sample_core(img, x, y, finite, mode, padding)
     return values.reshape(x.shape + channels).astype(out_dtype), valid
 
 
@@ -440,7 +493,8 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
 
 
 def sample_with_gradient(image: Float[Array, "H W C"], x: Float[Array, "*S"], y: Float[Array, "*S"],
-                         *, mode: Mode = "bilinear", padding: Padding = "border"
+                         *, mode: Mode = "bilinear", padding: Padding = "border",
+                         image_finite: bool | Bool[ArrayLike, ""] | None = None,
                          ) -> tuple[Array, Array, Array]:
     """The sample of `sample` and its derivatives w.r.t. `x` and `y`, from one set of taps:
     `(values, d/dx, d/dy)`, each `S + (C,)`.
@@ -448,11 +502,14 @@ def sample_with_gradient(image: Float[Array, "H W C"], x: Float[Array, "*S"], y:
     For callers that assemble a Jacobian themselves (the refinement's residuals). `image` must
     already be `(H, W, C)` in the coordinates' float dtype; `padding` is `"zeros"`, `"border"`
     or `"reflection"`. The derivatives are the ones `sample`'s JVP uses (from the right at
-    integer positions, 0 where clipped, 0 for `"nearest"`).
+    integer positions, 0 where clipped, 0 for `"nearest"`). Non-finite pixels and
+    `image_finite` as in `sample`: a non-finite pixel reaches only the values that weigh it,
+    whose derivatives are 0.
     """
     check_choice(mode, "mode", MODES)
     check_choice(padding, "padding", PADDINGS[:3])
+    finite = image_is_finite(image) if image_finite is None else image_finite
     if mode == "nearest":  # piecewise constant
-        value = _interpolate(image, x, y, mode, padding, derivative=False)[0]
+        value = _interpolate_checked(image, x, y, finite, mode, padding, False)[0]
         return value, jnp.zeros_like(value), jnp.zeros_like(value)
-    return _interpolate(image, x, y, mode, padding, derivative=True)
+    return _interpolate_checked(image, x, y, finite, mode, padding, True)

@@ -48,7 +48,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Shaped
 
 from ._checks import as_matrix3, as_points, broadcast_batch, check_choice, check_out_shape
-from .sampling import MODES, PADDINGS, sample, sampling_dtypes
+from .sampling import MODES, PADDINGS, image_is_finite, sample, sampling_dtypes
 from .synthesis import adjugate, quad_to_quad, template_corners
 
 __all__ = ["BEHIND_CAMERA", "rectify", "warp_perspective"]
@@ -198,13 +198,19 @@ def _warp(img, h, out_shape, channels_axis, mode, padding, fill_value, behind_ca
     h = h.astype(compute)
     source_shape = img.shape[img.ndim - spatial:][:2]
 
-    def one(image, hom):
-        u, v = _backproject(hom, source_shape, out_shape, behind_camera, compute)
-        return sample(image, u, v, mode=mode, padding=padding, fill_value=fill_value)
-
     n = len(batch)
     img = img.reshape((1,) * (n - len(image_batch)) + img.shape)
     h = h.reshape((1,) * (n - len(h_batch)) + h.shape)
+
+    # one predicate for the whole batch, outside the vmap: a batched one would run both of
+    # `sample`'s paths (with and without the guards for non-finite pixels)
+    finite = image_is_finite(img)
+
+    def one(image, hom):
+        u, v = _backproject(hom, source_shape, out_shape, behind_camera, compute)
+        return sample(image, u, v, mode=mode, padding=padding, fill_value=fill_value,
+                      image_finite=finite)
+
     out, valid = _broadcast_vmap(one, batch, img, h)
     return (out, valid) if return_mask else out
 
