@@ -270,11 +270,11 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     materialises the gathered taps for several loops), as `K` runs of `K·C` values.
     Shapes: x, y `S`; results `S + (C,)`.
 
-    With `guard`, a tap of weight 0 (outside the kernel's support: a window clipped into the
-    image, an integer coordinate) reads 0 rather than its pixel, and the derivatives are 0 where
-    the value is not finite: a non-finite pixel then reaches only the values that weigh it
-    (0·NaN is NaN). It costs selects on every tap, so callers guard only images that have a
-    non-finite pixel (`_interpolate_checked`).
+    With `guard`, a tap multiplied by a weight of 0 (outside the kernel's support: a window
+    clipped into the image, an integer coordinate) reads 0 rather than its pixel, and a
+    non-finite derivative is 0: a non-finite pixel then reaches only the values that weigh it
+    (0·NaN is NaN), and no derivative is NaN. It costs selects on every tap, so callers guard
+    only images that have a non-finite pixel (`_interpolate_checked`).
     """
     tx = _axis_taps(x, image.shape[1], mode, padding, derivative)
     ty = _axis_taps(y, image.shape[0], mode, padding, derivative)
@@ -295,20 +295,20 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
         tap_rows = [[run[..., j, :] for j in range(k)] for run in runs]
     else:
         tap_rows = [[_pixels(flat, o, channels) for o in row] for row in offsets]  # K × K, S + (C,)
-    if guard:  # columns, then rows: a row of weight 0 may hold a non-finite tap too
-        tap_rows = [[jnp.where(w[..., None] != 0, t, 0.0)
-                     for w, t in zip(tx.weight, taps, strict=True)] for taps in tap_rows]
-    rows = [_combine(tx.weight, taps) for taps in tap_rows]  # each S + (C,)
-    if guard:
-        rows = [jnp.where(w[..., None] != 0, r, 0.0) for w, r in zip(ty.weight, rows, strict=True)]
-    value = _combine(ty.weight, rows)
+    def guarded(weights, terms):  # each term reads 0 where its weight is 0: never 0·NaN
+        if not guard:
+            return terms
+        return [jnp.where(w[..., None] != 0, t, 0.0) for w, t in zip(weights, terms, strict=True)]
+
+    row_sums = [_combine(tx.weight, guarded(tx.weight, taps)) for taps in tap_rows]
+    value = _combine(ty.weight, guarded(ty.weight, row_sums))  # rows of weight 0 may hold one too
     if not derivative:
         return value, None, None
-    dvdx = _combine(ty.weight, [_combine(tx.dweight, taps) for taps in tap_rows])
-    dvdy = _combine(ty.dweight, rows)
-    if guard:  # a loss that masks the non-finite values out then has a finite gradient
-        finite = jnp.isfinite(value)
-        dvdx, dvdy = jnp.where(finite, dvdx, 0.0), jnp.where(finite, dvdy, 0.0)
+    drows = [_combine(tx.dweight, guarded(tx.dweight, taps)) for taps in tap_rows]
+    dvdx = _combine(ty.weight, guarded(ty.weight, drows))
+    dvdy = _combine(ty.dweight, guarded(ty.dweight, row_sums))
+    if guard:  # 0 where a tap that matters is not finite: a loss can mask such values out
+        dvdx, dvdy = (jnp.where(jnp.isfinite(d), d, 0.0) for d in (dvdx, dvdy))
     # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
     # materialising the gathered taps for three separate loops (measured 1.3x faster)
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])

@@ -1,5 +1,6 @@
 """Tests of `persp_jax.sampling.sample`: known values, references, gradients, dtypes, errors."""
 
+import functools
 import itertools
 
 import jax
@@ -8,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from hypothesis import example, given, settings
+from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 from persp_jax.sampling import MODES, PADDINGS, sample_with_gradient
@@ -151,6 +154,78 @@ def test_non_finite_coordinates_are_invalid_and_nan_free():
 # ---------------------------------------------------------------------------------------------
 # Gradients
 # ---------------------------------------------------------------------------------------------
+
+
+# ---------------------------------------------------------------------------------------------
+# Non-finite pixels reach only the values that weigh them
+# ---------------------------------------------------------------------------------------------
+
+# a grid of points over the image and a band around it, at integer and fractional positions
+GRID_Y, GRID_X = (a.ravel() for a in np.mgrid[-2.5:8.75:0.25, -2.5:10.75:0.25])
+
+
+@jax.jit
+def _values_and_gradients(image):
+    """For every (mode, padding): the values at the grid, and the derivatives w.r.t. the points
+    (from `sample_with_gradient` where it applies, else a per-point `jax.vjp`)."""
+    out = {}
+    for mode, padding in itertools.product(MODES, PADDINGS):
+        fn = functools.partial(_sample, mode=mode, padding=padding, fill_value=0.5)
+        values, vjp = jax.vjp(lambda x, y, fn=fn: fn(image, x, y)[0], GRID_X, GRID_Y)
+        finite = jnp.isfinite(values)
+        # a loss that masks the non-finite values out: its gradient must be finite
+        grad = vjp(jnp.where(finite, 1.0, 0.0))
+        out[mode, padding] = values, grad
+    for mode, padding in itertools.product(MODES, PADDINGS[:3]):
+        out[mode, padding, "with_gradient"] = sample_with_gradient(image, GRID_X, GRID_Y,
+                                                                   mode=mode, padding=padding)
+    return out
+
+
+CLEAN = _values_and_gradients(IMAGE)
+
+
+@settings(max_examples=12, deadline=None, derandomize=True)
+@given(row=st.integers(0, 6), col=st.integers(0, 8), channel=st.integers(0, 2),
+       bad=st.sampled_from([np.nan, np.inf, -np.inf]))
+@example(row=0, col=0, channel=0, bad=np.nan)
+@example(row=5, col=4, channel=1, bad=np.nan)  # the second-to-last row
+@example(row=6, col=8, channel=2, bad=np.inf)
+def test_a_non_finite_pixel_reaches_only_the_values_that_weigh_it(row, col, channel, bad):
+    """With one pixel NaN or ±Inf: exactly the values whose interpolation weight on it is
+    non-zero (those that change when the pixel changes) are non-finite, in its channel only;
+    every other value is unchanged, in every mode and padding; derivatives are never NaN, and
+    unchanged away from the pixel; the gradient of a loss that masks the non-finite values is
+    finite."""
+    image = IMAGE.copy()
+    image[row, col, channel] = bad
+    bumped = IMAGE.copy()
+    bumped[row, col, channel] += 1.0
+    got, moved = _values_and_gradients(image), _values_and_gradients(bumped)
+    for key, (values, grad) in ((k, v) for k, v in got.items() if len(k) == 2):
+        clean = CLEAN[key][0]
+        weighs = np.asarray(moved[key][0] != clean)  # non-zero weight on the pixel
+        assert weighs[:, channel].any() or key[1] == "zeros", key
+        np.testing.assert_array_equal(~np.isfinite(values), weighs, err_msg=str(key))
+        # the guarded path may round differently (another fusion): to an ulp or two
+        np.testing.assert_allclose(np.asarray(values)[~weighs], np.asarray(clean)[~weighs],
+                                   rtol=0, atol=1e-14, err_msg=str(key))
+        assert all(np.isfinite(g).all() for g in grad), key
+    # derivatives: never NaN; unchanged at points inside the image whose taps are all at least
+    # 3 px from the pixel (nearer, a derivative that would read it is 0)
+    far = (np.abs(GRID_X - col) >= 3) | (np.abs(GRID_Y - row) >= 3)
+    far &= (GRID_X >= 0) & (GRID_X <= 8) & (GRID_Y >= 0) & (GRID_Y <= 6)
+    for key in (k for k in got if len(k) == 3):
+        for d, d_clean in zip(got[key], CLEAN[key], strict=True):
+            assert np.isfinite(np.asarray(d)[far]).all(), key
+            np.testing.assert_allclose(np.asarray(d)[far], np.asarray(d_clean)[far], rtol=0,
+                                       atol=1e-13, err_msg=str(key))
+        assert all(np.isfinite(d).all() for d in got[key][1:]), key
+
+
+def test_image_finite_true_and_false_agree_on_finite_images():
+    ours = _sample(IMAGE, X, Y, mode="bicubic", image_finite=False)[0]
+    np.testing.assert_allclose(ours, _sample(IMAGE, X, Y, mode="bicubic")[0], atol=1e-15)
 
 
 @pytest.mark.parametrize("mode", ["bilinear", "bicubic"])
