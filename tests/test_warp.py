@@ -218,6 +218,57 @@ def test_degenerate_homography_is_all_invalid_and_finite():
     np.testing.assert_array_equal(grad, 0.0)
 
 
+@pytest.mark.parametrize("case", ["nan", "inf", "1e25", "1e-25"])
+def test_gradient_wrt_h_is_finite_for_non_finite_or_extreme_h(case):
+    """NaN/Inf entries: all-invalid output, zero gradient. A finite H scaled by 1e±25 (in float32
+    its adjugate would overflow): the warp and gradient of H itself, scaled back."""
+    h = H_PERSP.astype(np.float32)
+    if case in ("nan", "inf"):
+        h = h.copy()
+        h[0, 1] = np.nan if case == "nan" else np.inf
+    scale = {"1e25": 1e25, "1e-25": 1e-25}.get(case, 1.0)
+    image = IMAGE.astype(np.float32)
+
+    def loss(h):
+        return jnp.sum(pj.warp_perspective(image, h, (12, 14)) ** 2)
+
+    value, grad = jax.jit(jax.value_and_grad(loss))(h * np.float32(scale))
+    assert np.isfinite(grad).all()
+    if case in ("nan", "inf"):
+        assert float(value) == 0.0 and not np.asarray(grad).any()
+    else:
+        ref_value, ref_grad = jax.jit(jax.value_and_grad(loss))(h)
+        np.testing.assert_allclose(value, ref_value, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(grad) * scale, ref_grad, rtol=1e-3,
+                                   atol=1e-4 * np.abs(ref_grad).max())
+
+
+def test_nan_pixel_at_the_edge_stays_where_it_is_and_rectify_gradient_is_finite():
+    """A NaN in the last column and one in the second-to-last row: only the output pixels that
+    weigh them are NaN (the rest equal the warp of the clean image); a rectified loss that
+    masks non-finite values has a finite gradient w.r.t. the quad."""
+    image = IMAGE.copy()
+    image[3, -1, 0] = np.nan
+    image[-2, 5, 1] = np.nan
+    bumped = IMAGE.copy()
+    bumped[3, -1, 0] += 1
+    bumped[-2, 5, 1] += 1
+    for padding in ("zeros", "border"):
+        out = np.asarray(warp(image, H_PERSP, (12, 14), padding=padding))
+        clean = np.asarray(warp(IMAGE, H_PERSP, (12, 14), padding=padding))
+        weighs = np.asarray(warp(bumped, H_PERSP, (12, 14), padding=padding)) != clean
+        assert 0 < weighs.sum() < 20
+        np.testing.assert_array_equal(~np.isfinite(out), weighs)
+        np.testing.assert_allclose(out[~weighs], clean[~weighs], atol=1e-14)
+
+    def loss(quad):
+        out = pj.rectify(image, quad, (8, 8))
+        return jnp.sum(jnp.where(jnp.isfinite(out), out, 0.0) ** 2)
+
+    grad = jax.jit(jax.grad(loss))(CORNERS)
+    assert np.isfinite(grad).all() and np.abs(grad).max() > 0
+
+
 def test_gradient_finite_where_w_reaches_zero():
     # w = 1 - 0.2 x in the output frame (adj(H) row 3): exactly 0 at the output pixel x = 5
     h = np.linalg.inv(np.array([[1.0, 0, 0], [0, 1, 0], [-0.2, 0, 1]]))
