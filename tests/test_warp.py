@@ -346,7 +346,10 @@ def test_dtypes():
     u8 = (IMAGE * 255).astype(np.uint8)
     out8 = warp(u8, h32, (12, 14))
     assert out8.dtype == jnp.float32
-    np.testing.assert_allclose(out8, warp(u8.astype(np.float32), h32, (12, 14)), atol=1e-4)
+    # the two compile to different fusions (an integer image skips the non-finite-pixel cond),
+    # whose float32 source coordinates may differ by an ulp or two (~1e-6 px) where the image
+    # changes by up to 255 per px
+    np.testing.assert_allclose(out8, warp(u8.astype(np.float32), h32, (12, 14)), atol=1e-3)
 
 
 # ---------------------------------------------------------------------------------------------
