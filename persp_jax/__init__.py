@@ -1,10 +1,18 @@
 """persp_jax: differentiable perspective transforms in JAX.
 
-Closed-form homographies from four corner points (Sitkarev's note, Heckbert's composition),
-image warping through them, and photometric corner refinement with optimistix. Conventions:
-points are `(..., N, 2)` as `(x, y)`; homographies are `(..., 3, 3)` column-vector matrices mapping
-source to destination; images are `(..., H, W)` or `(..., H, W, C)` with integer pixel centres.
+Closed-form homographies from four corner points, image warping through them, and photometric
+corner refinement with optimistix. The unit square → quad map is the closed form of
+G. A. Sitkarev, «Синтез матриц преобразования перспективы» (Synthesis of perspective
+transformation matrices), Syktyvkar State University, Laboratory of Applied Mathematics and
+Programming, with its misprints corrected; quad → quad is composed from it as
+`square_to_quad(dst) @ adjugate(square_to_quad(src))` (Heckbert 1989).
+
+Conventions: points are `(..., N, 2)` as `(x, y)`; homographies are `(..., 3, 3)` column-vector
+matrices mapping source to destination; images are `(H, W)` or `(..., H, W, C)` (channels last)
+with integer pixel centres.
 """
+
+from importlib import metadata as _metadata
 
 from .dlt import check_correspondences as check_correspondences
 from .dlt import homography_from_points as homography_from_points
@@ -33,7 +41,10 @@ from .warp import rectify as rectify
 from .warp import template_corners as template_corners
 from .warp import warp_perspective as warp_perspective
 
-__version__ = "0.1.0"
+try:
+    __version__ = _metadata.version("persp_jax")
+except _metadata.PackageNotFoundError:  # a source tree on the path, not installed
+    __version__ = "0+unknown"
 
 __all__ = [
     "NormalEquationsLevenbergMarquardt",

@@ -393,6 +393,8 @@ def cmd_demo(args) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     from . import __version__
+    from .losses import LOSSES, ROBUST
+    from .sampling import MODES, PADDINGS
 
     parser = _Parser(prog=PROG, description=(
         "Differentiable perspective transforms in JAX: rectify a photographed quad, refine where "
@@ -413,9 +415,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output size (default: the mean lengths of the quad's opposite edges)")
     p.add_argument("-o", "--output", required=True, metavar="OUT",
                    help="output image; its extension picks the format")
-    p.add_argument("--mode", choices=("bilinear", "nearest", "bicubic"), default="bilinear",
+    p.add_argument("--mode", choices=MODES, default="bilinear",
                    help="interpolation (default: bilinear)")
-    p.add_argument("--padding", choices=("zeros", "border", "reflection"), default="zeros",
+    p.add_argument("--padding", choices=[p for p in PADDINGS if p != "fill"], default="zeros",
                    help="value of output pixels that fall outside the image (default: zeros)")
     p.set_defaults(run=cmd_rectify)
 
@@ -429,10 +431,10 @@ def build_parser() -> argparse.ArgumentParser:
                    + corners_help)
     p.add_argument("-o", "--output", default=".", metavar="DIR",
                    help="directory for NAME_rectified.png and NAME_overlay.png (default: .)")
-    p.add_argument("--loss", choices=("ssd", "zncc"), default="ssd",
+    p.add_argument("--loss", choices=LOSSES, default="ssd",
                    help="photometric loss: sum of squared differences, or zero-mean normalised "
                    "cross-correlation, which ignores gain and bias (default: ssd)")
-    p.add_argument("--robust", choices=("charbonnier", "huber"), default=None,
+    p.add_argument("--robust", choices=[r for r in ROBUST if r is not None], default=None,
                    help="robust penalty on the residuals, for partly occluded templates "
                    "(default: none)")
     p.add_argument("--max-steps", type=_positive_int, default=64, metavar="N",

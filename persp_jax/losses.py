@@ -28,6 +28,8 @@ the `max(·, 1)` keeps a template wholly outside finite (residuals 0).
 
 from __future__ import annotations
 
+from typing import Literal, get_args
+
 import jax
 import jax.numpy as jnp
 from jax import Array
@@ -36,11 +38,13 @@ from jaxtyping import Float
 from ._checks import check_choice
 from ._xla import before_reduction
 
-__all__ = ["LOSSES", "ROBUST", "photometric_residuals", "pixel_residuals", "residual_statistics",
-           "robust_residual", "statistics_use_values", "template_statistics"]
+__all__ = ["LOSSES", "ROBUST", "Loss", "Robust", "photometric_residuals", "pixel_residuals",
+           "residual_statistics", "robust_residual", "statistics_use_values", "template_statistics"]
 
-LOSSES = ("ssd", "zncc")
-ROBUST = (None, "charbonnier", "huber")
+Loss = Literal["ssd", "zncc"]
+Robust = Literal["charbonnier", "huber"]
+LOSSES: tuple[str, ...] = get_args(Loss)
+ROBUST: tuple[str | None, ...] = (None, *get_args(Robust))
 
 # A standard deviation never counts as smaller than this fraction of the root mean square of the
 # values (nor than the absolute floor below): a flat or empty patch gets finite normalised errors.
@@ -48,7 +52,7 @@ _STD_REL_FLOOR = 1e-6
 _STD_ABS_FLOOR = 1e-12
 
 
-def robust_residual(e: Array, kind: str | None, scale: Array | float) -> Array:
+def robust_residual(e: Array, kind: Robust | None, scale: Array | float) -> Array:
     """`ψ(e) = e · sqrt(2ρ(e) / e²)`, written so that it is smooth and finite at `e = 0`.
 
     **Arguments:** `e` errors (any shape); `kind` one of `ROBUST`; `scale` the robust scale `ε`
@@ -90,8 +94,8 @@ def photometric_residuals(
     mask: Float[Array, " N"],
     valid: Float[Array, " N"],
     *,
-    loss: str = "ssd",
-    robust: str | None = None,
+    loss: Loss = "ssd",
+    robust: Robust | None = None,
     robust_scale: float = 0.02,
 ) -> Float[Array, " N*C"]:
     """Residuals `r` with `Σ r² = K · loss`, `K = Σ mask²` (see the module doc).
@@ -135,7 +139,7 @@ def residual_statistics(
     mask: Float[Array, " N"],
     valid: Float[Array, " N"],
     *,
-    loss: str = "ssd",
+    loss: Loss = "ssd",
 ) -> tuple[Array, ...]:
     """The sums over all pixels that `photometric_residuals` depends on through `warped` and
     `valid`: the weight inside the image `()`, and for `"zncc"` the template's and the warped
@@ -168,8 +172,8 @@ def pixel_residuals(
     stats: tuple[Array, ...],
     template_stats: tuple[Array, Array],
     *,
-    loss: str = "ssd",
-    robust: str | None = None,
+    loss: Loss = "ssd",
+    robust: Robust | None = None,
     robust_scale: float = 0.02,
 ) -> Float[Array, " N*C"]:
     """`photometric_residuals` given `stats = residual_statistics(...)` and `template_stats =

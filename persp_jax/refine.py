@@ -30,7 +30,7 @@ from jaxtyping import ArrayLike, Bool, Float, Int
 from ._checks import check_choice, check_trailing, compute_dtype
 from ._residuals import LevelResidual, level_data
 from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
-from .losses import LOSSES, ROBUST
+from .losses import LOSSES, ROBUST, Loss, Robust
 from .pyramid import (
     MIN_LEVEL_SIZE,
     blur,
@@ -311,8 +311,8 @@ def refine_corners(
     corners: Float[ArrayLike, "4 2"],
     *,
     mask: Float[ArrayLike, "h w"] | None = None,
-    loss: str = "ssd",
-    robust: str | None = None,
+    loss: Loss = "ssd",
+    robust: Robust | None = None,
     robust_scale: float = 0.02,
     levels: int | None = None,
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,

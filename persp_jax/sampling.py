@@ -37,7 +37,7 @@ reading K² pixels per point, plus a copy of the image for bicubic, `"reflection
 from __future__ import annotations
 
 import functools
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
@@ -48,13 +48,13 @@ from jaxtyping import ArrayLike, Bool, Float, Shaped
 
 from ._checks import check_choice, compute_dtype
 
-__all__ = ["MODES", "PADDINGS", "sample", "sample_with_gradient", "sampling_dtypes"]
-
-MODES = ("bilinear", "nearest", "bicubic")
-PADDINGS = ("zeros", "border", "reflection", "fill")
+__all__ = ["MODES", "PADDINGS", "Mode", "Padding", "sample", "sample_with_gradient",
+           "sampling_dtypes"]
 
 Mode = Literal["bilinear", "nearest", "bicubic"]
 Padding = Literal["zeros", "border", "reflection", "fill"]
+MODES: tuple[str, ...] = get_args(Mode)
+PADDINGS: tuple[str, ...] = get_args(Padding)
 
 # The bicubic kernel's parameter: OpenCV's INTER_CUBIC and torch's grid_sample use a = -0.75.
 _CUBIC_A = -0.75

@@ -25,7 +25,7 @@ them outside `jit`.
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +55,10 @@ __all__ = [
     "square_to_quad",
     "transform_points",
 ]
+
+# quad_to_quad's `method`
+Method = Literal["closed_form", "linear_solve"]
+METHODS: tuple[str, ...] = get_args(Method)
 
 # What counts as zero at the precision of the input, in units of its dtype's machine epsilon: a
 # doubled triangle area relative to the quad's squared size (three corners collinear), and H[2, 2]
@@ -417,7 +421,7 @@ def _linear_solve_normalised(src: Quad, dst: Quad) -> Mat3:
 def quad_to_quad(
     src: Float[ArrayLike, "*batch 4 2"],
     dst: Float[ArrayLike, "*batch 4 2"],
-    method: Literal["closed_form", "linear_solve"] = "closed_form",
+    method: Method = "closed_form",
 ) -> Float[Array, "*batch 3 3"]:
     """The homography `H` with `transform_points(H, src) = dst`: corner `k` of `src` to corner `k`
     of `dst`.
@@ -438,7 +442,7 @@ def quad_to_quad(
     through the origin of `src`. The zero matrix where `src` or `dst` is degenerate
     (`is_degenerate`).
     """
-    check_choice(method, "method", ("closed_form", "linear_solve"))
+    check_choice(method, "method", METHODS)
     s, d = as_points(src, "src", 4), as_points(dst, "dst", 4)
     batch = broadcast_batch("src", s.shape[:-2], "dst", d.shape[:-2])
     # promoted jointly, as jnp would: int32 with float32 is float32

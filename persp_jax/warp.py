@@ -24,7 +24,6 @@ is then the padding's "nothing" value (0, or `fill_value`), finite, with zero gr
 from __future__ import annotations
 
 import operator
-from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -32,7 +31,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Shaped
 
 from ._checks import as_matrix3, as_points, broadcast_batch, check_choice
-from .sampling import MODES, PADDINGS, sample, sampling_dtypes
+from .sampling import MODES, PADDINGS, Mode, Padding, sample, sampling_dtypes
 from .synthesis import adjugate, quad_to_quad
 
 __all__ = ["rectify", "template_corners", "warp_perspective"]
@@ -162,8 +161,8 @@ def warp_perspective(
     H: Float[ArrayLike, "*batch 3 3"],
     out_shape: tuple[int, int],
     *,
-    mode: Literal["bilinear", "nearest", "bicubic"] = "bilinear",
-    padding: Literal["zeros", "border", "reflection", "fill"] = "zeros",
+    mode: Mode = "bilinear",
+    padding: Padding = "zeros",
     fill_value: float | Float[ArrayLike, " C"] = 0.0,
     return_mask: bool = False,
 ) -> Warped | tuple[Warped, Bool[Array, "*batch h w"]]:
