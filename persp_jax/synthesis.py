@@ -1,7 +1,9 @@
 """Closed-form synthesis of perspective transforms from four corner points.
 
-This is the method of Sitkarev's note (`shared/seed`), in the column-vector convention of OpenCV and
-kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector matrix is
+This is the method of G. A. Sitkarev, «Синтез матриц преобразования перспективы» (Synthesis of
+perspective transformation matrices), Syktyvkar State University, Laboratory of Applied
+Mathematics and Programming, with its misprints corrected, in the column-vector convention of
+OpenCV and kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector matrix is
 `T = Hᵀ`, so its coefficient `a_ij` is `H[j-1, i-1]` (see `paper_matrix`).
 
 Corners are ordered as the images of the unit square `(0,0), (1,0), (1,1), (0,1)`: top-left,
@@ -78,7 +80,8 @@ _SAFE_POINTS = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
 # XLA cannot do itself for floats (`x * 0.0` is not `0.0` when `x` is Inf or NaN).
 # ---------------------------------------------------------------------------------------------
 
-Mat3 = tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], tuple[Array, Array, Array]]
+Entry = Array | int | float  # an `(...)` array, or a static number (`0`, a scale `1.0`)
+Mat3 = tuple[tuple[Entry, Entry, Entry], tuple[Entry, Entry, Entry], tuple[Entry, Entry, Entry]]
 
 
 def _unstack(m: Array) -> Mat3:
@@ -150,7 +153,7 @@ def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3
 # ---------------------------------------------------------------------------------------------
 
 
-Quad = tuple[tuple[Array, Array], ...]  # four corners, each (x, y) of shape (...)
+Quad = tuple[tuple[Entry, Entry], ...]  # four corners, each (x, y) of shape (...)
 
 
 def _cross(p, q) -> Array:
