@@ -21,7 +21,7 @@ def before_reduction(x: Array) -> Array:
 
     XLA:CPU hands a reduction, with the elementwise work that produces its operand, to a
     YNNPACK fusion, which runs that work one operation at a time over the whole array (the
-    loss's sum of squares, 25 operations: 1.0 ms, against 0.2 ms as one loop). A clamp is not
+    loss's sum of squares: 25 passes over memory instead of one loop). A clamp is not
     a YNNPACK operation, so the producer stays one XLA loop and the reduction reads its result.
     `lax.optimization_barrier` cannot do this: XLA:CPU removes it before fusion.
     """
@@ -34,12 +34,12 @@ def materialised(x: Array) -> Array:
     """`x`, divided by a one computed at run time, so that it is a buffer.
 
     XLA:CPU otherwise fuses a per-pixel computation into each of its consumers and recomputes it
-    there (the sampling's gathers; for the Jacobian's 9 rows: 2-5x slower). A division is an
+    there (the sampling's gathers, once for each of the Jacobian's rows). A division is an
     expensive operation, which XLA does not duplicate into several consumers, so the loop that
     ends in it writes its result once. The one must not be a constant, which XLA would fold
-    away: `1 + 0·x₀` (exactly 1 for a finite first entry `x₀`, and 1 otherwise). It replaced an
-    identity matmul, the previous way of forcing a buffer (one 128-px Jacobian with the normal
-    equations: 1.24 -> 1.08 ms), which also needed its own batching rule under `jax.vmap`.
+    away: `1 + 0·x₀` (exactly 1 for a finite first entry `x₀`, and 1 otherwise). It is cheaper
+    than an identity matmul, the other way of forcing a buffer, which also needs its own batching
+    rule under `jax.vmap`.
     """
     first = jax.lax.stop_gradient(x).reshape(-1)[0]
     one = jnp.where(jnp.isfinite(first), 1 + 0 * first, 1).astype(x.dtype)

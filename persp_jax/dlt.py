@@ -18,12 +18,12 @@ refines the reprojection error by Levenberg–Marquardt, so its matrix differs a
 Why the eigenvector of `Aᵀ W A`, through `jnp.linalg.eigh`, and not the 8×8 normal equations with
 `h33 = 1`: the fixed gauge solves a different least-squares problem (not invariant under
 similarities of the images, biased towards small `h33`), and it breaks down where the true
-`H[2, 2]` is 0. An 8×8 solve is about 13× faster on CPU (2 µs against 24 µs per matrix, float64),
-but `eigh` is still about 10× faster than kornia's SVD path, and its second-smallest eigenvalue is
-a degeneracy test at no extra cost. Its gradient is a custom JVP that uses only the gaps between
-the smallest eigenvalue and the others (`_smallest_eigenpair`): JAX's own `eigh` rule divides by
-every eigenvalue gap and gives NaN when two of the *large* eigenvalues coincide, which symmetric
-point sets (a square mapped to a square) do.
+`H[2, 2]` is 0. An 8×8 solve is cheaper, but `eigh` is cheaper than an SVD (kornia's path), and
+its second-smallest eigenvalue is a degeneracy test at no extra cost. Its gradient is a custom
+JVP that uses only the gaps between the smallest eigenvalue and the others
+(`_smallest_eigenpair`): JAX's own `eigh` rule divides by every eigenvalue gap and gives NaN when
+two of the *large* eigenvalues coincide, which symmetric point sets (a square mapped to a square)
+do.
 
 Scale and degeneracy follow `synthesis`: `H[2, 2] = 1` where that scale exists (largest entry 1
 otherwise); degenerate inputs give the zero matrix, finite, with zero gradient. A set is

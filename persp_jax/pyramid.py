@@ -63,7 +63,7 @@ def _blur_axis(image: Array, axis: int, step: int = 1, twice: bool = False) -> A
     at every `step`-th pixel (from the first): decimating here, rather than after, saves the
     pixels that would be thrown away. `twice`: the blur applied twice, in one pass.
 
-    Without a padded copy of `image` (XLA:CPU writes one out: 0.2 ms for a 512 x 512 photograph):
+    Without a padded copy of `image` (XLA:CPU would write one out, an extra pass over memory):
     the outputs whose taps all lie inside read `image` directly, the few at either end read it
     at reflected indices, and the three parts are joined.
     """
@@ -168,8 +168,8 @@ def prefiltered_levels(image: Float[ArrayLike, "H W *C"], levels: int) -> list[A
     """`gaussian_pyramid(blur(image), levels)[1:]`, the coarser levels of the pyramid of the
     blurred image, without the blurred image itself: level 1 takes the prefilter's blur and the
     pyramid's in one decimating 9-tap pass per axis (the binomial kernel convolved with itself).
-    A blur of a whole photograph was most of a refinement's cost outside its solves (512 x 512:
-    0.8 ms of 1.0 ms for its pyramid).
+    A blur of a whole photograph at full resolution would be most of a refinement's cost outside
+    its solves.
 
     **Arguments:** `image` `(H, W)` or `(H, W, C)`, `levels` >= 1. **Returns:** `levels - 1`
     arrays, as `gaussian_pyramid`'s levels 1 on.

@@ -117,7 +117,7 @@ def _to_index(f: Array, size: int) -> Array:
 
     Read from the mantissa after adding 1.5·2^p (p = 23 in float32, 52 in float64): XLA:CPU's
     float-to-int conversion saturates (compares and selects for NaN and overflow), which keeps the
-    sampling loop scalar; this is one add and one integer subtract (measured 10-20 % faster warps).
+    sampling loop scalar; this is one add and one integer subtract.
     """
     if f.dtype == jnp.float32 and size < 2**21:
         int_type, magic = jnp.int32, 1.5 * 2.0**23
@@ -224,7 +224,7 @@ def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -
     `[-BAND, size - 1 + BAND]` outside which no value changes. The derivative of that step (0
     where clipped or non-finite, ±1 where reflected, from the right) is folded into the weight
     derivatives here rather than left to autodiff: the JVPs of `where` and `clip` (selects) keep
-    XLA:CPU from vectorising the sampling loop (measured 3x slower forward-mode derivatives).
+    XLA:CPU from vectorising the sampling loop.
     """
     # windows of the image itself for nearest and bilinear with zeros and border: no image copy
     window = padding in ("zeros", "border") and mode != "bicubic"
@@ -277,8 +277,8 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     if any(short):  # a window needs K pixels along each axis: zeros beyond the image
         image = jnp.pad(image, ((0, short[0]), (0, short[1]), (0, 0)))
     _, width, channels = image.shape
-    # one offset per point, then constants (measured 10 % faster than adding row and column
-    # offsets per tap)
+    # one offset per point, then constants (fewer integer adds than row and column offsets per
+    # tap)
     first = (ty.start * width + tx.start) * channels
     offsets = [[first + (r * width + j) * channels for j in range(k)] for r in range(k)]
     flat = image.reshape(-1)
@@ -294,7 +294,7 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     dvdx = _combine(ty.weight, [_combine(tx.dweight, taps) for taps in tap_rows])
     dvdy = _combine(ty.dweight, rows)
     # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
-    # materialising the gathered taps for three separate loops (measured 1.3x faster)
+    # materialising the gathered taps for three separate loops
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
     return value, dvdx, dvdy
 

@@ -3,8 +3,8 @@
 This is the method of G. A. Sitkarev, «Синтез матриц преобразования перспективы» (Synthesis of
 perspective transformation matrices), Syktyvkar State University, Laboratory of Applied
 Mathematics and Programming, with its misprints corrected, in the column-vector convention of
-OpenCV and kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector matrix is
-`T = Hᵀ`, so its coefficient `a_ij` is `H[j-1, i-1]` (see `paper_matrix`).
+OpenCV and kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector
+matrix is `T = Hᵀ`, so its coefficient `a_ij` is `H[j-1, i-1]` (see `paper_matrix`).
 
 Corners are ordered as the images of the unit square `(0,0), (1,0), (1,1), (0,1)`: top-left,
 top-right, bottom-right, bottom-left.

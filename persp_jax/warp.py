@@ -103,7 +103,7 @@ def _backproject(h: Array, front: Array, out_shape: tuple[int, int], dtype) -> t
     in_front = w > jnp.finfo(dtype).eps * (jnp.abs(wx) + jnp.abs(wy) + jnp.abs(wz))
     # double where: no 1/0 in the value or the gradient. One reciprocal rather than two divides:
     # XLA:CPU materialises each divide of the map in its own pass instead of fusing it into the
-    # sampling loop (measured 1.3x faster warps)
+    # sampling loop
     r = 1 / jnp.where(in_front, w, 1.0)
     u = (m[0, 0] * x + m[0, 1] * y + m[0, 2]) * r
     v = (m[1, 0] * x + m[1, 1] * y + m[1, 2]) * r
