@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float, Real
 
 from ._checks import as_points, broadcast_batch, check_trailing, compute_dtype, widened_call
 from .synthesis import Mat3, _finish, _matmul, _unstack
@@ -222,12 +222,12 @@ def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:
 
 
 def homography_from_points(
-    src: Float[ArrayLike, "*batch N 2"],
-    dst: Float[ArrayLike, "*batch N 2"],
-    weights: Float[ArrayLike, "*batch N"] | None = None,
+    src: Real[ArrayLike, "*#batch N 2"],
+    dst: Real[ArrayLike, "*#batch N 2"],
+    weights: Real[ArrayLike, "*#batch N"] | None = None,
     *,
     return_valid: bool = False,
-) -> Float[Array, "*batch 3 3"] | tuple[Float[Array, "*batch 3 3"], Bool[Array, "*batch"]]:
+) -> Float[Array, "*#batch 3 3"] | tuple[Float[Array, "*#batch 3 3"], Bool[Array, "*#batch"]]:
     """The least-squares homography `H` with `transform_points(H, src) ≈ dst`, from N ≥ 4
     correspondences: the normalised DLT (Hartley), weighted.
 
@@ -257,9 +257,9 @@ def homography_from_points(
 
 
 def check_correspondences(
-    src: Float[ArrayLike, "*batch N 2"],
-    dst: Float[ArrayLike, "*batch N 2"],
-    weights: Float[ArrayLike, "*batch N"] | None = None,
+    src: Real[ArrayLike, "*#batch N 2"],
+    dst: Real[ArrayLike, "*#batch N 2"],
+    weights: Real[ArrayLike, "*#batch N"] | None = None,
 ) -> None:
     """Raise `ValueError` naming the first degenerate correspondence set; do nothing otherwise.
 

@@ -25,7 +25,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int, Real, Shaped
 
 from ._checks import check_choice, check_trailing, compute_dtype
 from ._residuals import LevelResidual, level_data
@@ -306,11 +306,11 @@ def _as_image(x, name: str):
 
 
 def refine_corners(
-    template: Float[ArrayLike, "h w *C"],
-    image: Float[ArrayLike, "H W *C"],
-    corners: Float[ArrayLike, "4 2"],
+    template: Real[ArrayLike, "h w *C"],
+    image: Real[ArrayLike, "H W *C"],
+    corners: Real[ArrayLike, "4 2"],
     *,
-    mask: Float[ArrayLike, "h w"] | None = None,
+    mask: Shaped[ArrayLike, "h w"] | None = None,
     loss: Loss = "ssd",
     robust: Robust | None = None,
     robust_scale: float = 0.02,

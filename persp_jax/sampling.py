@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import Array
 from jax.custom_derivatives import SymbolicZero
-from jaxtyping import ArrayLike, Bool, Float, Shaped
+from jaxtyping import ArrayLike, Bool, Float, Real, Shaped
 
 from ._checks import check_choice, compute_dtype
 
@@ -349,14 +349,14 @@ def _channel_products(derivative: Array, tangent: Array) -> Array:
 
 
 def sample(
-    image: Shaped[ArrayLike, "H W *C"],
-    x: Float[ArrayLike, "*S"],
-    y: Float[ArrayLike, "*S"],
+    image: Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "H W C"],
+    x: Real[ArrayLike, "*S"],
+    y: Real[ArrayLike, "*S"],
     *,
     mode: Mode = "bilinear",
     padding: Padding = "zeros",
-    fill_value: float | Float[ArrayLike, " C"] = 0.0,
-) -> tuple[Float[Array, "*S *C"], Bool[Array, "*S"]]:
+    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] = 0.0,
+) -> tuple[Float[Array, "*S C"] | Float[Array, "*S"], Bool[Array, "*S"]]:
     """Sample `image` at the real pixel coordinates `(x, y)`: differentiable, NaN-free.
 
     Pixel `[i, j]` has its centre at `x = j`, `y = i` (integer centres, OpenCV and kornia's

@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float, Real
 
 from ._checks import (
     as_matrix3,
@@ -131,7 +131,7 @@ def _matmul(p: Mat3, q: Mat3) -> Mat3:
     )  # type: ignore[return-value]
 
 
-def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def adjugate(matrix: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     """The adjugate (transposed cofactor matrix) of 3×3 matrices.
 
     `adj(M) @ M = det(M) · I`, so for a homography `adj(H)` is its inverse up to scale (paper eq.
@@ -227,7 +227,7 @@ def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
     return q.astype(dtype), out_dtype
 
 
-def is_degenerate(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+def is_degenerate(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     """Whether a quad has no homography: three corners (numerically) collinear, or NaN/Inf.
 
     With `p_k` the corners relative to corner 0, a quad is degenerate when one of the four
@@ -245,7 +245,7 @@ def is_degenerate(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]
     return widened_call(lambda q: _Conditioned(q, eps).degenerate, q)
 
 
-def is_convex(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+def is_convex(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     """Whether a non-degenerate quad is convex (all four corner turns have the same sign).
 
     Non-convex and self-intersecting ("bow-tie") quads still define a homography, and every
@@ -267,7 +267,7 @@ def is_convex(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     return widened_call(convex, q)
 
 
-def check_quad(quad: Float[ArrayLike, "*batch 4 2"], name: str = "quad") -> None:
+def check_quad(quad: Real[ArrayLike, "*batch 4 2"], name: str = "quad") -> None:
     """Raise `ValueError` naming the first degenerate quad in `quad`; do nothing otherwise.
 
     An eager helper for notebooks and scripts (it reads values, so it cannot run under `jit`; use
@@ -358,7 +358,7 @@ def _finish(m: Mat3, degenerate: Array, eps: float) -> Array:
     return h * scale[..., None, None]
 
 
-def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+def square_to_quad(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
     """The homography taking the unit square `(0,0),(1,0),(1,1),(0,1)` to `quad` (paper §4.1).
 
     Closed form, no linear solve. A parallelogram gives `H[2, 0] = H[2, 1] = 0` (an affine map)
@@ -382,7 +382,7 @@ def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
     return widened_call(synthesise, q).astype(out_dtype)
 
 
-def quad_to_square(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+def quad_to_square(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
     """The homography taking `quad` to the unit square (paper §4.2): the adjugate of
     `square_to_quad(quad)`.
 
@@ -422,10 +422,10 @@ def _linear_solve_normalised(src: Quad, dst: Quad) -> Mat3:
 
 
 def quad_to_quad(
-    src: Float[ArrayLike, "*batch 4 2"],
-    dst: Float[ArrayLike, "*batch 4 2"],
+    src: Real[ArrayLike, "*#batch 4 2"],
+    dst: Real[ArrayLike, "*#batch 4 2"],
     method: Method = "closed_form",
-) -> Float[Array, "*batch 3 3"]:
+) -> Float[Array, "*#batch 3 3"]:
     """The homography `H` with `transform_points(H, src) = dst`: corner `k` of `src` to corner `k`
     of `dst`.
 
@@ -466,8 +466,8 @@ def quad_to_quad(
 
 
 def get_perspective_transform(
-    src: Float[ArrayLike, "*batch 4 2"], dst: Float[ArrayLike, "*batch 4 2"]
-) -> Float[Array, "*batch 3 3"]:
+    src: Real[ArrayLike, "*#batch 4 2"], dst: Real[ArrayLike, "*#batch 4 2"]
+) -> Float[Array, "*#batch 3 3"]:
     """`quad_to_quad(src, dst)` under the name that OpenCV and kornia use for it."""
     return quad_to_quad(src, dst)
 
@@ -478,11 +478,11 @@ def get_perspective_transform(
 
 
 def transform_points(
-    homography: Float[ArrayLike, "*batch 3 3"],
-    points: Float[ArrayLike, "*batch N 2"],
+    homography: Real[ArrayLike, "*#batch 3 3"],
+    points: Real[ArrayLike, "*#batch N 2"],
     *,
     return_valid: bool = False,
-) -> Float[Array, "*batch N 2"] | tuple[Float[Array, "*batch N 2"], Bool[Array, "*batch N"]]:
+) -> Float[Array, "*#batch N 2"] | tuple[Float[Array, "*#batch N 2"], Bool[Array, "*#batch N"]]:
     """Apply homographies to points, with the perspective divide.
 
     `[x', y', w']ᵀ = H [x, y, 1]ᵀ`, result `(x'/w', y'/w')`. A point mapped to the line at infinity
@@ -515,7 +515,7 @@ def transform_points(
     return (out, valid) if return_valid else out
 
 
-def paper_matrix(homography: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def paper_matrix(homography: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     """The paper's row-vector matrix `T = Hᵀ`, for which `[x' y' w'] = [u v 1] T`.
 
     Its entry `T[i-1, j-1]` is the paper's `a_ij` (`paper_coefficients` names them).
@@ -525,7 +525,7 @@ def paper_matrix(homography: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*b
     return jnp.swapaxes(as_matrix3(homography, "homography"), -1, -2)
 
 
-def paper_coefficients(homography: Float[ArrayLike, "*batch 3 3"]) -> dict[str, Array]:
+def paper_coefficients(homography: Real[ArrayLike, "*batch 3 3"]) -> dict[str, Array]:
     """The paper's coefficients `{"a11": ..., ..., "a33": ...}` of `T = Hᵀ`, each of shape `(...)`.
 
     `a_ij = T[i-1, j-1] = H[j-1, i-1]`; e.g. `a31, a32` are the translation and `a13, a23` the

@@ -28,7 +28,7 @@ import operator
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float, Shaped
+from jaxtyping import ArrayLike, Bool, Float, Real, Shaped
 
 from ._checks import as_matrix3, as_points, broadcast_batch, check_choice
 from .sampling import MODES, PADDINGS, Mode, Padding, sample, sampling_dtypes
@@ -36,6 +36,8 @@ from .synthesis import adjugate, quad_to_quad
 
 __all__ = ["rectify", "template_corners", "warp_perspective"]
 
+# `(H, W)` or `(..., H, W, C)`: an array of rank >= 3 always ends in a channel axis
+Image = Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "*#batch H W C"]
 # shape `broadcast(batch) + out_shape (+ (C,))`: jaxtyping allows one variadic dim per string
 Warped = Float[Array, "..."]
 
@@ -157,15 +159,15 @@ def _warp(img, h, front, out_shape, channels_axis, mode, padding, fill_value, re
 
 
 def warp_perspective(
-    image: Shaped[ArrayLike, "*batch H W *C"],
-    H: Float[ArrayLike, "*batch 3 3"],
+    image: Image,
+    H: Real[ArrayLike, "*#batch 3 3"],
     out_shape: tuple[int, int],
     *,
     mode: Mode = "bilinear",
     padding: Padding = "zeros",
-    fill_value: float | Float[ArrayLike, " C"] = 0.0,
+    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] = 0.0,
     return_mask: bool = False,
-) -> Warped | tuple[Warped, Bool[Array, "*batch h w"]]:
+) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
     """Warp `image` by the homography `H`: `out[y, x] = image sampled at H⁻¹(x, y)`.
 
     `H` maps source pixel coordinates to output pixel coordinates (the matrix of
@@ -210,11 +212,11 @@ def warp_perspective(
 
 
 def rectify(
-    image: Shaped[ArrayLike, "*batch H W *C"],
-    quad: Float[ArrayLike, "*batch 4 2"],
+    image: Image,
+    quad: Real[ArrayLike, "*#batch 4 2"],
     out_shape: tuple[int, int],
     **warp_kwargs,
-) -> Warped | tuple[Warped, Bool[Array, "*batch h w"]]:
+) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
     """Map the quad `quad` of `image` onto the whole `(h, w)` output.
 
     Corner `k` of `quad` (top-left, top-right, bottom-right, bottom-left, as `(x, y)` pixel
