@@ -365,6 +365,6 @@ def test_runs_with_runtime_dependencies_only(workdir, files):
 def test_readme_set_up_commands():
     """The README's two set-up commands, exactly as new users must type them."""
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    assert "\npip install -e . && persp-jax demo\n" in readme
+    assert '\npip install -e ".[cli]" && persp-jax demo\n' in readme
     assert ('\npip install torch==2.13.0 && pip install -e ".[test]" && python -m pytest -q\n'
             in readme)
