@@ -77,7 +77,7 @@ def broadcast_batch(name_a: str, shape_a, name_b: str, shape_b) -> tuple[int, ..
         ) from None
 
 
-def check_choice(value, name: str, choices: tuple[str, ...]) -> str:
+def check_choice(value, name: str, choices: tuple[str | None, ...]) -> str | None:
     if value not in choices:
         raise ValueError(f"`{name}` must be one of {choices}, got {value!r}")
     return value

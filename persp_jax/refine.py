@@ -17,6 +17,7 @@ reason.
 from __future__ import annotations
 
 import functools
+import typing
 
 import equinox as eqx
 import jax
@@ -99,6 +100,8 @@ def _loops_over_batches() -> bool:
     return jax.default_backend() == "cpu" and jax.device_count() == 1
 
 
+# optimistix needs a global function without a closure: no run-time type-checking wrapper
+@typing.no_type_check
 def _solve_per_item(inputs):
     """optimistix's primal solve (`inputs`: its inputs, then its function and its while loop).
 
