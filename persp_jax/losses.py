@@ -33,7 +33,7 @@ from typing import Literal, get_args
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jaxtyping import Float
+from jaxtyping import ArrayLike, Float, Real
 
 from ._checks import check_choice
 from ._xla import before_reduction
@@ -73,7 +73,8 @@ def robust_residual(e: Array, kind: Robust | None, scale: Array | float) -> Arra
     return e * jnp.sqrt(factor)
 
 
-def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tuple[Array, Array]:
+def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike, shift: ArrayLike
+                    ) -> tuple[Array, Array]:
     """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`.
 
     From the moments of `values - shift` (a constant near the mean, against cancellation), which
@@ -89,10 +90,10 @@ def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tup
 
 
 def photometric_residuals(
-    template: Float[Array, "N C"],
-    warped: Float[Array, "N C"],
-    mask: Float[Array, " N"],
-    valid: Float[Array, " N"],
+    template: Real[ArrayLike, "N C"],
+    warped: Real[ArrayLike, "N C"],
+    mask: Real[ArrayLike, " N"],
+    valid: Real[ArrayLike, " N"],
     *,
     loss: Loss = "ssd",
     robust: Robust | None = None,
@@ -119,7 +120,7 @@ def photometric_residuals(
                            robust_scale=robust_scale)
 
 
-def template_statistics(template: Float[Array, "N C"], mask: Float[Array, " N"]
+def template_statistics(template: Real[ArrayLike, "N C"], mask: Real[ArrayLike, " N"]
                         ) -> tuple[Array, Array]:
     """The sums over the template alone that `pixel_residuals` needs: its own weight
     `K = max(Σ mask², 1)` `()` and its standard deviation under `mask²` `(C,)` (the SSD's unit).
@@ -134,10 +135,10 @@ def template_statistics(template: Float[Array, "N C"], mask: Float[Array, " N"]
 
 
 def residual_statistics(
-    template: Float[Array, "N C"],
-    warped: Float[Array, "N C"],
-    mask: Float[Array, " N"],
-    valid: Float[Array, " N"],
+    template: Real[ArrayLike, "N C"],
+    warped: Real[ArrayLike, "N C"],
+    mask: Real[ArrayLike, " N"],
+    valid: Real[ArrayLike, " N"],
     *,
     loss: Loss = "ssd",
 ) -> tuple[Array, ...]:
@@ -165,10 +166,10 @@ def statistics_use_values(loss: str) -> bool:
 
 
 def pixel_residuals(
-    template: Float[Array, "N C"],
-    warped: Float[Array, "N C"],
-    mask: Float[Array, " N"],
-    valid: Float[Array, " N"],
+    template: Real[ArrayLike, "N C"],
+    warped: Real[ArrayLike, "N C"],
+    mask: Real[ArrayLike, " N"],
+    valid: Real[ArrayLike, " N"],
     stats: tuple[Array, ...],
     template_stats: tuple[Array, Array],
     *,
