@@ -66,7 +66,7 @@ def test_eight_devices(report):
 def _check(case: str, result: dict) -> None:
     assert result["ran"], result
     assert result["max_abs_diff"] <= TOLERANCE[case.split("/")[0]], result
-    # JAX before 0.9 writes the spec as PartitionSpec(...), later ones as P(...)
+    # older JAX (0.8.0) writes the spec as PartitionSpec(...), newer as P(...)
     assert result["spec"].startswith(("P('batch'", "PartitionSpec('batch'")), result
     assert result["split"], result
     # refine's vmapped while loops stop when every element has converged: one all-reduce of the
