@@ -20,7 +20,8 @@ from jax import Array
 # relative to the largest entry of H (a homography that sends the origin to infinity).
 ZERO_EPS_FACTOR = 64.0
 
-Mat3 = tuple[tuple[Array, Array, Array], tuple[Array, Array, Array], tuple[Array, Array, Array]]
+Entry = Array | int | float  # an `(...)` array, or a static number (`0`, a scale `1.0`)
+Mat3 = tuple[tuple[Entry, Entry, Entry], tuple[Entry, Entry, Entry], tuple[Entry, Entry, Entry]]
 
 
 def unstack(m: Array) -> Mat3:

@@ -18,12 +18,12 @@ refines the reprojection error by Levenberg–Marquardt, so its matrix differs a
 Why the eigenvector of `Aᵀ W A`, through `jnp.linalg.eigh`, and not the 8×8 normal equations with
 `h33 = 1`: the fixed gauge solves a different least-squares problem (not invariant under
 similarities of the images, biased towards small `h33`), and it breaks down where the true
-`H[2, 2]` is 0. An 8×8 solve is about 13× faster on CPU (2 µs against 24 µs per matrix, float64),
-but `eigh` is still about 10× faster than kornia's SVD path, and its second-smallest eigenvalue is
-a degeneracy test at no extra cost. Its gradient is a custom JVP that uses only the gaps between
-the smallest eigenvalue and the others (`_smallest_eigenpair`): JAX's own `eigh` rule divides by
-every eigenvalue gap and gives NaN when two of the *large* eigenvalues coincide, which symmetric
-point sets (a square mapped to a square) do.
+`H[2, 2]` is 0. An 8×8 solve is cheaper, but `eigh` is cheaper than an SVD (kornia's path), and
+its second-smallest eigenvalue is a degeneracy test at no extra cost. Its gradient is a custom
+JVP that uses only the gaps between the smallest eigenvalue and the others
+(`_smallest_eigenpair`): JAX's own `eigh` rule divides by every eigenvalue gap and gives NaN when
+two of the *large* eigenvalues coincide, which symmetric point sets (a square mapped to a square)
+do.
 
 Scale and degeneracy follow `synthesis`: `H[2, 2] = 1` where that scale exists (largest entry 1
 otherwise); degenerate inputs give the zero matrix, finite, with zero gradient. A set is
@@ -48,7 +48,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float, Real
 
 from ._checks import (
     as_points,
@@ -230,12 +230,12 @@ def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:
 
 
 def homography_from_points(
-    src: Float[ArrayLike, "*batch N 2"],
-    dst: Float[ArrayLike, "*batch N 2"],
-    weights: Float[ArrayLike, "*batch N"] | None = None,
+    src: Real[ArrayLike, "*#batch N 2"],
+    dst: Real[ArrayLike, "*#batch N 2"],
+    weights: Real[ArrayLike, "*#batch N"] | None = None,
     *,
     return_valid: bool = False,
-) -> Float[Array, "*batch 3 3"] | tuple[Float[Array, "*batch 3 3"], Bool[Array, "*batch"]]:
+) -> Float[Array, "*#batch 3 3"] | tuple[Float[Array, "*#batch 3 3"], Bool[Array, "*#batch"]]:
     """The least-squares homography `H` with `transform_points(H, src) ≈ dst`, from N ≥ 4
     correspondences: the normalised DLT (Hartley), weighted.
 
@@ -266,11 +266,11 @@ def homography_from_points(
 
 
 def check_correspondences(
-    src: Float[ArrayLike, "*batch N 2"],
-    dst: Float[ArrayLike, "*batch N 2"],
-    weights: Float[ArrayLike, "*batch N"] | None = None,
+    src: Real[ArrayLike, "*#batch N 2"],
+    dst: Real[ArrayLike, "*#batch N 2"],
+    weights: Real[ArrayLike, "*#batch N"] | None = None,
     *,
-    valid: Bool[ArrayLike, "*batch N"] | None = None,
+    valid: Bool[ArrayLike, "*#batch N"] | None = None,
 ) -> None:
     """Raise `ValueError` naming the first degenerate correspondence set; do nothing otherwise.
 

@@ -37,15 +37,14 @@ from __future__ import annotations
 
 import abc
 import dataclasses
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, get_args
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jax.typing import ArrayLike
-from jaxtyping import Float
+from jaxtyping import ArrayLike, Float, Real
 
 from ._checks import check_pixel_arrays, check_real
 from ._xla import before_reduction
@@ -53,10 +52,10 @@ from ._xla import before_reduction
 __all__ = ["LOSSES", "ROBUST", "SSD", "ZNCC", "AbstractLoss", "AbstractRobust", "Charbonnier",
            "Huber", "as_loss", "photometric_residuals", "template_statistics"]
 
-LOSSES = ("ssd", "zncc")
-ROBUST = (None, "charbonnier", "huber")
 LossName = Literal["ssd", "zncc"]
 RobustName = Literal["charbonnier", "huber"]
+LOSSES: tuple[str, ...] = get_args(LossName)
+ROBUST: tuple[str | None, ...] = (None, *get_args(RobustName))
 
 # A standard deviation never counts as smaller than this fraction of the root mean square of the
 # values (nor than the absolute floor below): a flat or empty patch gets finite normalised errors.
@@ -182,7 +181,8 @@ class AbstractLoss(eqx.Module):
         """The residuals `r` (1-D), `Σ r² = max(Σ mask², 1) · loss`."""
 
 
-def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tuple[Array, Array]:
+def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike, shift: ArrayLike
+                    ) -> tuple[Array, Array]:
     """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`.
 
     From the moments of `values - shift` (a constant near the mean, against cancellation), which
@@ -197,7 +197,7 @@ def _weighted_stats(values: Array, w2: Array, total: Array, shift: Array) -> tup
     return mean + shift, jnp.sqrt(var + floor)
 
 
-def template_statistics(template: Float[Array, "N C"], mask: Float[Array, " N"]
+def template_statistics(template: Real[ArrayLike, "N C"], mask: Real[ArrayLike, " N"]
                         ) -> tuple[Array, Array]:
     """The sums over the template alone that the built-in losses need: its own weight
     `K = max(Σ mask², 1)` `()` and its standard deviation under `mask²` `(C,)` (the SSD's unit).
@@ -370,10 +370,10 @@ def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | Non
 
 
 def photometric_residuals(
-    template: Float[ArrayLike, "*pixels C"],
-    warped: Float[ArrayLike, "*pixels C"],
-    mask: Float[ArrayLike, "*pixels"],
-    valid: Float[ArrayLike, "*pixels"],
+    template: Real[ArrayLike, "*pixels C"],
+    warped: Real[ArrayLike, "*pixels C"],
+    mask: Real[ArrayLike, "*pixels"],
+    valid: Real[ArrayLike, "*pixels"],
     *,
     loss: LossName | AbstractLoss = "ssd",
     robust: RobustName | AbstractRobust | None = None,

@@ -17,6 +17,7 @@ reason.
 from __future__ import annotations
 
 import functools
+import typing
 
 import equinox as eqx
 import jax
@@ -25,7 +26,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int, Real, Shaped
 
 from ._checks import (
     as_array,
@@ -107,6 +108,8 @@ def _loops_over_batches() -> bool:
     return jax.default_backend() == "cpu" and jax.device_count() == 1
 
 
+# optimistix needs a global function without a closure: no run-time type-checking wrapper
+@typing.no_type_check
 def _solve_per_item(inputs):
     """optimistix's primal solve (`inputs`: its inputs, then its function and its while loop).
 
@@ -306,11 +309,11 @@ def _as_image(x, name: str):
 
 
 def refine_corners(
-    template: Float[ArrayLike, "h w *C"],
-    image: Float[ArrayLike, "H W *C"],
-    corners: Float[ArrayLike, "4 2"],
+    template: Real[ArrayLike, "h w *C"],
+    image: Real[ArrayLike, "H W *C"],
+    corners: Real[ArrayLike, "4 2"],
     *,
-    mask: Float[ArrayLike, "h w"] | None = None,
+    mask: Shaped[ArrayLike, "h w"] | None = None,
     loss: LossName | AbstractLoss = "ssd",
     robust: RobustName | AbstractRobust | None = None,
     robust_scale: float = 0.02,

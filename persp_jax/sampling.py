@@ -37,25 +37,24 @@ reading K² pixels per point, plus a copy of the image for bicubic, `"reflection
 from __future__ import annotations
 
 import functools
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
 from jax.custom_derivatives import SymbolicZero
-from jaxtyping import ArrayLike, Bool, Float, Shaped
+from jaxtyping import ArrayLike, Bool, Float, Real, Shaped
 
 from ._checks import as_array, as_image, check_choice, compute_dtype
 
-__all__ = ["MODES", "PADDINGS", "image_is_finite", "sample", "sample_with_gradient",
-           "sampling_dtypes"]
-
-MODES = ("bilinear", "nearest", "bicubic")
-PADDINGS = ("zeros", "border", "reflection", "fill")
+__all__ = ["MODES", "PADDINGS", "Mode", "Padding", "image_is_finite", "sample",
+           "sample_with_gradient", "sampling_dtypes"]
 
 Mode = Literal["bilinear", "nearest", "bicubic"]
 Padding = Literal["zeros", "border", "reflection", "fill"]
+MODES: tuple[str, ...] = get_args(Mode)
+PADDINGS: tuple[str, ...] = get_args(Padding)
 
 # The bicubic kernel's parameter: OpenCV's INTER_CUBIC and torch's grid_sample use a = -0.75.
 _CUBIC_A = -0.75
@@ -118,7 +117,7 @@ def _to_index(f: Array, size: int) -> Array:
 
     Read from the mantissa after adding 1.5·2^p (p = 23 in float32, 52 in float64): XLA:CPU's
     float-to-int conversion saturates (compares and selects for NaN and overflow), which keeps the
-    sampling loop scalar; this is one add and one integer subtract (measured 10-20 % faster warps).
+    sampling loop scalar; this is one add and one integer subtract.
     """
     if f.dtype == jnp.float32 and size < 2**21:
         int_type, magic = jnp.int32, 1.5 * 2.0**23
@@ -225,7 +224,7 @@ def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -
     `[-BAND, size - 1 + BAND]` outside which no value changes. The derivative of that step (0
     where clipped or non-finite, ±1 where reflected, from the right) is folded into the weight
     derivatives here rather than left to autodiff: the JVPs of `where` and `clip` (selects) keep
-    XLA:CPU from vectorising the sampling loop (measured 3x slower forward-mode derivatives).
+    XLA:CPU from vectorising the sampling loop.
     """
     # windows of the image itself for nearest and bilinear with zeros and border: no image copy
     window = padding in ("zeros", "border") and mode != "bicubic"
@@ -285,8 +284,8 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     if any(short):  # a window needs K pixels along each axis: zeros beyond the image
         image = jnp.pad(image, ((0, short[0]), (0, short[1]), (0, 0)))
     _, width, channels = image.shape
-    # one offset per point, then constants (measured 10 % faster than adding row and column
-    # offsets per tap)
+    # one offset per point, then constants (fewer integer adds than row and column offsets per
+    # tap)
     first = (ty.start * width + tx.start) * channels
     offsets = [[first + (r * width + j) * channels for j in range(k)] for r in range(k)]
     flat = image.reshape(-1)
@@ -310,7 +309,7 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     if guard:  # 0 where a tap that matters is not finite: a loss can mask such values out
         dvdx, dvdy = (jnp.where(jnp.isfinite(d), d, 0.0) for d in (dvdx, dvdy))
     # one stacked result: XLA:CPU then computes the three in one loop over the taps, instead of
-    # materialising the gathered taps for three separate loops (measured 1.3x faster)
+    # materialising the gathered taps for three separate loops
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
     return value, dvdx, dvdy
 
@@ -385,15 +384,15 @@ def image_is_finite(image: Array) -> Array:
 
 
 def sample(
-    image: Shaped[ArrayLike, "H W *C"],
-    x: Float[ArrayLike, "*S"],
-    y: Float[ArrayLike, "*S"],
+    image: Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "H W C"],
+    x: Real[ArrayLike, "*S"],
+    y: Real[ArrayLike, "*S"],
     *,
     mode: Mode = "bilinear",
     padding: Padding = "zeros",
-    fill_value: float | Float[ArrayLike, " C"] = 0.0,
+    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] = 0.0,
     image_finite: bool | Bool[ArrayLike, ""] | None = None,
-) -> tuple[Float[Array, "*S *C"], Bool[Array, "*S"]]:
+) -> tuple[Float[Array, "*S C"] | Float[Array, "*S"], Bool[Array, "*S"]]:
     """Sample `image` at the real pixel coordinates `(x, y)`: differentiable, NaN-free.
 
     Pixel `[i, j]` has its centre at `x = j`, `y = i` (integer centres, OpenCV and kornia's

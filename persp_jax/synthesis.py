@@ -1,8 +1,10 @@
 """Closed-form synthesis of perspective transforms from four corner points.
 
-This is the method of Sitkarev's note (`shared/seed`), in the column-vector convention of OpenCV and
-kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector matrix is
-`T = Hᵀ`, so its coefficient `a_ij` is `H[j-1, i-1]` (see `paper_matrix`).
+This is the method of G. A. Sitkarev, «Синтез матриц преобразования перспективы» (Synthesis of
+perspective transformation matrices), Syktyvkar State University, Laboratory of Applied
+Mathematics and Programming, with its misprints corrected, in the column-vector convention of
+OpenCV and kornia: `[x', y', w']ᵀ = H [u, v, 1]ᵀ`, `x = x'/w'`, `y = y'/w'`. The paper's row-vector
+matrix is `T = Hᵀ`, so its coefficient `a_ij` is `H[j-1, i-1]` (see `paper_matrix`).
 
 Corners are ordered as the images of the unit square `(0,0), (1,0), (1,1), (0,1)`: top-left,
 top-right, bottom-right, bottom-left.
@@ -25,13 +27,13 @@ them outside `jit`.
 from __future__ import annotations
 
 import functools
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float
+from jaxtyping import ArrayLike, Bool, Float, Real
 
 from ._checks import (
     as_matrix3,
@@ -44,7 +46,7 @@ from ._checks import (
     compute_dtype,
     widened_call,
 )
-from ._mat3 import ZERO_EPS_FACTOR, Mat3, add_all, adj, finish, matmul, mul, stack, unstack
+from ._mat3 import ZERO_EPS_FACTOR, Entry, Mat3, add_all, adj, finish, matmul, mul, stack, unstack
 
 __all__ = [
     "adjugate",
@@ -61,12 +63,16 @@ __all__ = [
     "transform_points",
 ]
 
+# quad_to_quad's `method`
+Method = Literal["closed_form", "linear_solve"]
+METHODS: tuple[str, ...] = get_args(Method)
+
 # Corners 1, 2, 3 of the unit square, relative to corner 0: they stand in for a degenerate quad, so
 # that the arithmetic downstream (and its gradient) stays finite.
 _SAFE_POINTS = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
 
 
-def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def adjugate(matrix: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     """The adjugate (transposed cofactor matrix) of 3×3 matrices.
 
     `adj(M) @ M = det(M) · I`, so for a homography `adj(H)` is its inverse up to scale (paper eq.
@@ -88,7 +94,7 @@ def adjugate(matrix: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3
 # ---------------------------------------------------------------------------------------------
 
 
-Quad = tuple[tuple[Array, Array], ...]  # four corners, each (x, y) of shape (...)
+Quad = tuple[tuple[Entry, Entry], ...]  # four corners, each (x, y) of shape (...)
 
 
 def _cross(p, q) -> Array:
@@ -162,7 +168,7 @@ def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
     return q.astype(dtype), out_dtype
 
 
-def is_degenerate(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+def is_degenerate(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     """Whether a quad has no homography: three corners (numerically) collinear, or NaN/Inf.
 
     With `p_k` the corners relative to corner 0, a quad is degenerate when one of the four
@@ -180,7 +186,7 @@ def is_degenerate(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]
     return widened_call(lambda q: _Conditioned(q, eps).degenerate, q)
 
 
-def is_convex(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+def is_convex(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     """Whether a non-degenerate quad is convex (all four corner turns have the same sign).
 
     Non-convex and self-intersecting ("bow-tie") quads still define a homography, and every
@@ -202,7 +208,7 @@ def is_convex(quad: Float[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     return widened_call(convex, q)
 
 
-def check_quad(quad: Float[ArrayLike, "*batch 4 2"], name: str = "quad") -> None:
+def check_quad(quad: Real[ArrayLike, "*batch 4 2"], name: str = "quad") -> None:
     """Raise `ValueError` naming the first degenerate quad in `quad`; do nothing otherwise.
 
     An eager helper for notebooks and scripts (it reads values, so it cannot run under `jit`; use
@@ -272,7 +278,7 @@ def _denormalise(m: Mat3, src, dst) -> Mat3:
     return m  # type: ignore[return-value]
 
 
-def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+def square_to_quad(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
     """The homography taking the unit square `(0,0),(1,0),(1,1),(0,1)` to `quad` (paper §4.1).
 
     Closed form, no linear solve. A parallelogram gives `H[2, 0] = H[2, 1] = 0` (an affine map)
@@ -296,7 +302,7 @@ def square_to_quad(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch
     return widened_call(synthesise, q).astype(out_dtype)
 
 
-def quad_to_square(quad: Float[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+def quad_to_square(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
     """The homography taking `quad` to the unit square (paper §4.2): the adjugate of
     `square_to_quad(quad)`.
 
@@ -336,10 +342,10 @@ def _linear_solve_normalised(src: Quad, dst: Quad) -> Mat3:
 
 
 def quad_to_quad(
-    src: Float[ArrayLike, "*batch 4 2"],
-    dst: Float[ArrayLike, "*batch 4 2"],
-    method: Literal["closed_form", "linear_solve"] = "closed_form",
-) -> Float[Array, "*batch 3 3"]:
+    src: Real[ArrayLike, "*#batch 4 2"],
+    dst: Real[ArrayLike, "*#batch 4 2"],
+    method: Method = "closed_form",
+) -> Float[Array, "*#batch 3 3"]:
     """The homography `H` with `transform_points(H, src) = dst`: corner `k` of `src` to corner `k`
     of `dst`.
 
@@ -359,7 +365,7 @@ def quad_to_quad(
     through the origin of `src`. The zero matrix where `src` or `dst` is degenerate
     (`is_degenerate`).
     """
-    check_choice(method, "method", ("closed_form", "linear_solve"))
+    check_choice(method, "method", METHODS)
     s, d = as_points(src, "src", 4), as_points(dst, "dst", 4)
     batch = broadcast_batch("src", s.shape[:-2], "dst", d.shape[:-2])
     # promoted jointly, as jnp would: int32 with float32 is float32
@@ -380,8 +386,8 @@ def quad_to_quad(
 
 
 def get_perspective_transform(
-    src: Float[ArrayLike, "*batch 4 2"], dst: Float[ArrayLike, "*batch 4 2"]
-) -> Float[Array, "*batch 3 3"]:
+    src: Real[ArrayLike, "*#batch 4 2"], dst: Real[ArrayLike, "*#batch 4 2"]
+) -> Float[Array, "*#batch 3 3"]:
     """`quad_to_quad(src, dst)` under the name that OpenCV and kornia use for it."""
     return quad_to_quad(src, dst)
 
@@ -404,11 +410,11 @@ def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4
 
 
 def transform_points(
-    homography: Float[ArrayLike, "*batch 3 3"],
-    points: Float[ArrayLike, "*batch N 2"],
+    homography: Real[ArrayLike, "*#batch 3 3"],
+    points: Real[ArrayLike, "*#batch N 2"],
     *,
     return_valid: bool = False,
-) -> Float[Array, "*batch N 2"] | tuple[Float[Array, "*batch N 2"], Bool[Array, "*batch N"]]:
+) -> Float[Array, "*#batch N 2"] | tuple[Float[Array, "*#batch N 2"], Bool[Array, "*#batch N"]]:
     """Apply homographies to points, with the perspective divide.
 
     `[x', y', w']ᵀ = H [x, y, 1]ᵀ`, result `(x'/w', y'/w')`. A point mapped to the line at infinity
@@ -442,7 +448,7 @@ def transform_points(
     return (out, valid) if return_valid else out
 
 
-def paper_matrix(homography: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def paper_matrix(homography: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
     """The paper's row-vector matrix `T = Hᵀ`, for which `[x' y' w'] = [u v 1] T`.
 
     Its entry `T[i-1, j-1]` is the paper's `a_ij` (`paper_coefficients` names them).
@@ -452,7 +458,7 @@ def paper_matrix(homography: Float[ArrayLike, "*batch 3 3"]) -> Float[Array, "*b
     return jnp.swapaxes(as_matrix3(homography, "homography"), -1, -2)
 
 
-def paper_coefficients(homography: Float[ArrayLike, "*batch 3 3"]) -> dict[str, Array]:
+def paper_coefficients(homography: Real[ArrayLike, "*batch 3 3"]) -> dict[str, Array]:
     """The paper's coefficients `{"a11": ..., ..., "a33": ...}` of `T = Hᵀ`, each of shape `(...)`.
 
     `a_ij = T[i-1, j-1] = H[j-1, i-1]`; e.g. `a31, a32` are the translation and `a13, a23` the

@@ -40,12 +40,12 @@ constant, so gradients are exact), so a huge or tiny finite scale of `H` changes
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float, Shaped
+from jaxtyping import ArrayLike, Bool, Float, Real, Shaped
 
 from ._checks import (
     as_image,
@@ -57,14 +57,16 @@ from ._checks import (
     check_out_shape,
     check_warp_memory,
 )
-from .sampling import MODES, PADDINGS, image_is_finite, sample, sampling_dtypes
+from .sampling import MODES, PADDINGS, Mode, Padding, image_is_finite, sample, sampling_dtypes
 from .synthesis import adjugate, quad_to_quad, template_corners
 
 __all__ = ["BEHIND_CAMERA", "rectify", "warp_perspective"]
 
-BEHIND_CAMERA = ("mask", "sample")
 BehindCamera = Literal["mask", "sample"]
+BEHIND_CAMERA: tuple[str, ...] = get_args(BehindCamera)
 
+# `(H, W)` or `(..., H, W, C)`: an array of rank >= 3 always ends in a channel axis
+Image = Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "*#batch H W C"]
 # shape `broadcast(batch) + out_shape (+ (C,))`: jaxtyping allows one variadic dim per string
 Warped = Float[Array, "..."]
 
@@ -105,7 +107,7 @@ def _backproject(h: Array, source_shape: tuple[int, int], out_shape: tuple[int, 
     positive, negative = w > tol, w < -tol
     # double where: no 1/0 in the value or the gradient. One reciprocal rather than two divides:
     # XLA:CPU materialises each divide of the map in its own pass instead of fusing it into the
-    # sampling loop (measured 1.3x faster warps)
+    # sampling loop
     r = 1 / jnp.where(positive | negative, w, 1.0)
     u = (m[0, 0] * x + m[0, 1] * y + m[0, 2]) * r
     v = (m[1, 0] * x + m[1, 1] * y + m[1, 2]) * r
@@ -216,16 +218,16 @@ def _warp(img, h, out_shape, channels_axis, mode, padding, fill_value, behind_ca
 
 
 def warp_perspective(
-    image: Shaped[ArrayLike, "*batch H W *C"],
-    H: Float[ArrayLike, "*batch 3 3"],
+    image: Image,
+    H: Real[ArrayLike, "*#batch 3 3"],
     out_shape: tuple[int, int],
     *,
-    mode: Literal["bilinear", "nearest", "bicubic"] = "bilinear",
-    padding: Literal["zeros", "border", "reflection", "fill"] = "zeros",
-    fill_value: float | Float[ArrayLike, " C"] = 0.0,
+    mode: Mode = "bilinear",
+    padding: Padding = "zeros",
+    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] = 0.0,
     behind_camera: BehindCamera = "mask",
     return_mask: bool = False,
-) -> Warped | tuple[Warped, Bool[Array, "*batch h w"]]:
+) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
     """Warp `image` by the homography `H`: `out[y, x] = image sampled at H⁻¹(x, y)`.
 
     `H` maps source pixel coordinates to output pixel coordinates (the matrix of
@@ -282,11 +284,11 @@ def warp_perspective(
 
 
 def rectify(
-    image: Shaped[ArrayLike, "*batch H W *C"],
-    quad: Float[ArrayLike, "*batch 4 2"],
+    image: Image,
+    quad: Real[ArrayLike, "*#batch 4 2"],
     out_shape: tuple[int, int],
     **warp_kwargs,
-) -> Warped | tuple[Warped, Bool[Array, "*batch h w"]]:
+) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
     """Map the quad `quad` of `image` onto the whole `(h, w)` output.
 
     Corner `k` of `quad` (top-left, top-right, bottom-right, bottom-left, as `(x, y)` pixel
