@@ -481,7 +481,8 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
     return jnp.broadcast_to(fill, (channels,))
 
 
-def sample_with_gradient(image: Float[Array, "H W C"], x: Float[Array, "*S"], y: Float[Array, "*S"],
+def sample_with_gradient(image: Float[ArrayLike, "H W C"], x: Float[ArrayLike, "*S"],
+                         y: Float[ArrayLike, "*S"],
                          *, mode: Mode = "bilinear", padding: Padding = "border",
                          image_finite: bool | Bool[ArrayLike, ""] | None = None,
                          ) -> tuple[Array, Array, Array]:

@@ -13,8 +13,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 import persp_jax
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -98,7 +96,6 @@ def test_pages_speak_of_the_product_alone():
 
 
 def test_site_builds_strict(tmp_path):
-    pytest.importorskip("mkdocs", reason='the docs extra: pip install -e ".[docs]"')
     site = tmp_path / "site"
     env = dict(os.environ, NO_MKDOCS_2_WARNING="1",
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
@@ -124,7 +121,6 @@ def test_site_builds_strict(tmp_path):
 
 
 def test_docstring_lists_are_loosened():
-    pytest.importorskip("griffe", reason='the docs extra: pip install -e ".[docs]"')
     spec = importlib.util.spec_from_file_location("griffe_docs", DOCS / "hooks" / "griffe_docs.py")
     griffe_docs = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(griffe_docs)
