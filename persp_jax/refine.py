@@ -271,18 +271,21 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         jnp.stack([corners, y]), data)
     initial_loss, loss = losses[0], losses[1]
-    accepted = (jnp.isfinite(loss) & (loss <= initial_loss)
-                & (coverages[1] >= options.min_coverage))
-    refined = jnp.where(accepted, y, corners)
+    # one test decides both the flag and the corners: a refinement that is not a success keeps
+    # its start exactly (a finest solve that did not converge may have wandered to a collapsed
+    # quad whose loss is still below the start's)
+    success = (level_success[-1] & jnp.isfinite(loss) & (loss <= initial_loss)
+               & (coverages[1] >= options.min_coverage))
+    refined = jnp.where(success, y, corners)
     return RefineResult(
         corners=refined,
         homography=quad_to_quad(template_corners((height, width), refined.dtype), refined),
-        loss=jnp.where(accepted, loss, initial_loss),
+        loss=jnp.where(success, loss, initial_loss),
         initial_loss=initial_loss,
-        success=accepted & level_success[-1],
+        success=success,
         num_steps=jnp.stack(num_steps),
         level_success=jnp.stack(level_success),
-        coverage=jnp.where(accepted, coverages[1], coverages[0]),
+        coverage=jnp.where(success, coverages[1], coverages[0]),
     )
 
 
