@@ -36,8 +36,10 @@ MIN_LEVEL_SIZE = 8
 
 # The side the default number of levels aims for at the coarsest level: large enough for the
 # template to keep recognisable structure, small enough that corner errors of an eighth of the
-# template size shrink to a couple of pixels there.
-_DEFAULT_COARSEST = 24
+# template size shrink to a pixel or two there. 16 rather than 24 (one more level for 128 and
+# 256 px): starts 8-16 px off converged more often (`bench/RESULTS.md`), the extra level's
+# 16-px solve costing little.
+_DEFAULT_COARSEST = 16
 
 _BINOMIAL = (1.0, 4.0, 6.0, 4.0, 1.0)
 # ... convolved with itself: two blurs in one pass. A blur with a symmetric kernel commutes with
@@ -49,8 +51,8 @@ def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -
     """The number of pyramid levels for a template of `(height, width)` pixels.
 
     The largest `L` whose coarsest level keeps a side of at least `coarsest` pixels:
-    `L = 1 + floor(log2(min(height, width) / coarsest))`, at least 1. With the default 24:
-    64 px -> 2 levels, 128 px -> 3, 256 px -> 4, 512 px -> 5.
+    `L = 1 + floor(log2(min(height, width) / coarsest))`, at least 1. With the default 16:
+    32 px -> 2 levels, 64 px -> 3, 128 px -> 4, 256 px -> 5, 512 px -> 6.
     """
     side = min(int(height), int(width))
     if side < 2 * coarsest:

@@ -75,8 +75,9 @@ class RefineResult(eqx.Module):
     - `loss`: the loss of the finest level's solve (level 0; with `polish=False` on the images
       blurred after the warp) at `corners`; `initial_loss`: at the initial corners. Never
       `loss > initial_loss`.
-    - `success`: the finest level's solve succeeded, the result is finite, not worse than the
-      start, and at least `min_coverage` of the template lies inside the image.
+    - `success`: the finest level's solve converged, the result is finite, not worse than the
+      start, and at least `min_coverage` of the template lies inside the image. False means
+      `corners` are exactly the initial corners.
     - `num_steps`: solver steps per level, coarsest first: `(levels,)`.
     - `level_success`: whether each of those solves reported success, same shape.
     - `coverage`: the fraction of the (masked) template inside the image at `corners`.
@@ -314,7 +315,7 @@ def refine_corners(
     corners: Float[ArrayLike, "4 2"],
     *,
     mask: Float[ArrayLike, "h w"] | None = None,
-    loss: str = "ssd",
+    loss: str = "zncc",
     robust: str | None = None,
     robust_scale: float = 0.02,
     levels: int | None = None,
@@ -324,7 +325,7 @@ def refine_corners(
     max_steps: int = _DEFAULT_MAX_STEPS,
     min_coverage: float = 0.25,
     prefilter: bool = True,
-    polish: bool = True,
+    polish: bool = False,
 ) -> RefineResult:
     """Refine where a template's corners lie in an image, against a photometric loss.
 
@@ -341,9 +342,14 @@ def refine_corners(
       channels. No batch dims: `jax.vmap` over `(template, image, corners)` for batches.
     - `corners`: `(4, 2)` initial corners in image pixels, TL, TR, BR, BL, as `(x, y)`.
     - `mask`: optional `(h, w)` template weights in `[0, 1]` (0 = ignore the pixel).
-    - `loss`: `"ssd"` or `"zncc"` (zero-mean normalised: ignores gain and bias); `robust`:
-      `None`, `"charbonnier"` or `"huber"` (for occlusion); `robust_scale` (see `losses.py`).
-    - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (128 px: 3, 256 px: 4).
+    - `loss`: `"zncc"` (the default: zero-mean normalised, which ignores a gain and bias of the
+      image, as OpenCV's ECC) or `"ssd"` (plain differences: only for images of the very same
+      exposure); `robust`: `None`, `"charbonnier"` or `"huber"` (for occlusion); `robust_scale`
+      (see `losses.py`). ZNCC is the default because real photographs of the same scene differ
+      in exposure, gamma and compression: there SSD's optimum moves (or it fails), ZNCC's does
+      not, and on images that do agree ZNCC finds the same corners.
+    - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (64 px: 3, 128 px: 4,
+      256 px: 5: a coarsest level of 16-31 px, where a start 16 px off is 1-2 px off).
       The template's coarsest level must keep a side of at least `MIN_LEVEL_SIZE` (8) pixels.
     - `solver`: any optimistix least-squares solver or minimiser; default
       `default_solver(dtype, rtol, atol)`: Levenberg–Marquardt, optimistix's iteration stepping
@@ -358,19 +364,23 @@ def refine_corners(
       level never sees the image blurred before the warp: that blur does not commute with a
       perspective warp, and its optimum would be biased (0.05–0.6 px seen); `polish` says how
       the finest level is solved instead.
-    - `polish`: with `prefilter`, `True` solves the finest level on the unfiltered images: exact,
-      and the fastest on clean images, but on noisy ones the solve fits the noise, drawn towards
-      half-pixel shifts where bilinear interpolation averages it (median error 0.37-0.50 px in
-      `bench/RESULTS.md`, ECC 0.05-0.15). `False` blurs the warped image in the template's
-      frame there (and the template alike), which keeps the optimum exact for any warp and is
-      not drawn by the noise (0.07-0.16 px), at the cost of blurring the Jacobian too: 1.3-1.4x
-      the time of a clean refinement. Pass `polish=False` for noisy images.
+    - `polish`: the final solve (with `prefilter`). `False` (the default) blurs the warped image
+      in the template's frame (and the template alike) at the finest level: the optimum stays
+      exact for any warp (the blur comes after it), and it is not drawn by noise. `True` solves
+      the finest level on the unfiltered images: exact and a little faster on clean images, but
+      on noisy ones the solve fits the noise, drawn towards half-pixel shifts where bilinear
+      interpolation averages it (a template cut at an integer position from a noisy image ends
+      ~0.3 px off, against ~0.1 px blurred). The default is the one that is right on noisy,
+      compressed photographs, and as exact on clean ones.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
-    **Returns:** a `RefineResult`. Never worse than the start: if the solve fails, diverges,
-    ends with a higher loss or with the template (mostly) outside the image, `corners` are the
-    initial ones and `success` is False. Every field is finite for finite inputs, including a
+    **Returns:** a `RefineResult`. A failed refinement keeps its start: `success` is False
+    exactly when the finest level's solve did not converge (within `max_steps`), or ended
+    non-finite, with a higher loss than the start's, or with the template (mostly) outside the
+    image; then `corners` are the initial ones, exactly (alone and under `jax.vmap`), and
+    `loss` is `initial_loss`. An iterate the solver left unconverged is never returned, however
+    low its loss (it may be a collapsed quad). Every field is finite for finite inputs, including a
     template wholly outside the image.
 
     **Dtypes:** computed in the promoted dtype of the inputs (integer images: the default float

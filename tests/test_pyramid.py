@@ -70,8 +70,8 @@ def test_pyramid_sizes():
     assert sizes == [(129, 64, 2), (65, 32, 2), (33, 16, 2), (17, 8, 2)]
 
 
-@pytest.mark.parametrize("side, levels", [(16, 1), (47, 1), (48, 2), (64, 2), (128, 3),
-                                          (256, 4), (512, 5)])
+@pytest.mark.parametrize("side, levels", [(16, 1), (31, 1), (32, 2), (63, 2), (64, 3),
+                                          (128, 4), (256, 5), (512, 6)])
 def test_default_levels(side, levels):
     assert default_levels(side, side) == levels
     assert default_levels(side, 4 * side) == levels  # the smaller side decides

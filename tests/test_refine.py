@@ -3,7 +3,7 @@ normalised loss, occlusion with the robust loss, vmap = loop with per-element fl
 outside the image, the never-worse guarantee, other optimistix solvers, implicit gradients against
 finite differences, and argument errors.
 
-Kept fast: 64-px templates (2 pyramid levels) cut from a 160-px crop, a few starts, and as few
+Kept fast: 64-px templates (3 pyramid levels) cut from a 160-px crop, a few starts, and as few
 distinct (dtype, loss, solver) configurations as possible, since each one compiles once.
 """
 
@@ -48,8 +48,8 @@ def test_converges_float32(float32_results):
         assert bool(r.success)
         assert r.corners.dtype == jnp.float32
         assert float(r.loss) <= float(r.initial_loss)
-        # 2 levels, the finest one unfiltered (polish)
-        assert r.num_steps.shape == (2,) and np.all(np.asarray(r.num_steps) >= 1)
+        # 3 levels, the finest one blurred after the warp
+        assert r.num_steps.shape == (3,) and np.all(np.asarray(r.num_steps) >= 1)
         assert float(r.coverage) == pytest.approx(1.0)
 
 
@@ -72,8 +72,8 @@ def test_converges_float64():
 def test_illumination_with_normalised_loss():
     lit = 1.3 * IMAGE + np.float32(0.1)
     c0 = starts(1, 3.0, seed=2)[0]
-    zncc = refine_corners(TEMPLATE, lit, c0, loss="zncc")
-    ssd = refine_corners(TEMPLATE, lit, c0)
+    zncc = refine_corners(TEMPLATE, lit, c0)  # the default loss
+    ssd = refine_corners(TEMPLATE, lit, c0, loss="ssd")
     assert bool(zncc.success)
     assert corner_error(zncc.corners) < 0.02
     assert corner_error(zncc.corners) < corner_error(ssd.corners)
@@ -83,8 +83,8 @@ def test_occlusion_with_robust_loss():
     occluded = TEMPLATE.copy()
     occluded[:29, :29] = 1.0  # a white patch over 20 % of the template
     c0 = starts(1, 3.0, seed=3)[0]
-    robust = refine_corners(occluded, IMAGE, c0, robust="charbonnier")
-    ssd = refine_corners(occluded, IMAGE, c0)
+    robust = refine_corners(occluded, IMAGE, c0, loss="ssd", robust="charbonnier")
+    ssd = refine_corners(occluded, IMAGE, c0, loss="ssd")
     assert bool(robust.success)
     # converged by the §6 criterion (< 1 px; this hard white patch ends near 0.5 px), where SSD
     # is pulled many pixels away
@@ -104,7 +104,7 @@ def test_perspective_template_is_found_without_bias(polish):
     template = rectify(IMAGE, quad, (S, S))
     start = quad + np.random.default_rng(5).normal(0.0, 2.0, (4, 2)).astype(np.float32)
     r = refine_corners(template, IMAGE, start, polish=polish)
-    assert r.num_steps.shape == (2,)
+    assert r.num_steps.shape == (3,)
     assert bool(r.success)
     assert corner_error(r.corners, quad) < 0.02
 
@@ -116,8 +116,8 @@ def test_noisy_images_without_polish():
     template = TEMPLATE + rng.normal(0.0, 0.03, TEMPLATE.shape).astype(np.float32)
     image = IMAGE + rng.normal(0.0, 0.03, IMAGE.shape).astype(np.float32)
     c0 = starts(1, 3.0)[0]
-    blurred = refine_corners(template, image, c0, polish=False)
-    unfiltered = refine_corners(template, image, c0)
+    blurred = refine_corners(template, image, c0)  # the default final solve
+    unfiltered = refine_corners(template, image, c0, polish=True)
     assert bool(blurred.success)
     assert corner_error(blurred.corners) < 0.25
     assert corner_error(blurred.corners) < corner_error(unfiltered.corners)
@@ -141,13 +141,70 @@ def test_vmap_equals_loop_with_per_element_flags(float32_results, one_by_one, sh
     else:
         batched = jax.vmap(refine_corners)(templates, np.broadcast_to(IMAGE, (n,) + IMAGE.shape),
                                            c0)
-    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 2)
+    assert batched.corners.shape == (n, 4, 2) and batched.num_steps.shape == (n, 3)
     np.testing.assert_array_equal(np.asarray(batched.success)[:4], [True, True, True, False])
     for k, r in enumerate(float32_results):
         np.testing.assert_allclose(np.asarray(batched.corners[k]), np.asarray(r.corners),
                                    atol=1e-3)
         np.testing.assert_array_equal(np.asarray(batched.num_steps[k]), np.asarray(r.num_steps))
     np.testing.assert_array_equal(np.asarray(batched.corners[3]), c0[3])
+
+
+def jpeg(image, quality):
+    import cv2
+
+    u8 = np.clip(np.round(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
+    _, encoded = cv2.imencode(".jpg", u8, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(encoded, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+
+
+def test_defaults_find_a_perspective_template_under_gain_and_jpeg():
+    # a second photograph of the scene: exposure changed, both compressed; the template is the
+    # quad's view rendered exactly (bilinear) before compression
+    from persp_jax import rectify
+
+    quad = TRUE + np.array([[4.0, -3.0], [-3.0, 2.0], [2.0, 4.0], [-4.0, -2.0]], np.float32)
+    template = jpeg(rectify(IMAGE, quad, (S, S)), 90)
+    image = jpeg(0.8 * IMAGE + 0.1, 75)
+    start = quad + np.random.default_rng(6).normal(0.0, 3.0, (4, 2)).astype(np.float32)
+    r = refine_corners(template, image, start)
+    assert corner_error(start, quad) > 2.0
+    assert bool(r.success)
+    assert corner_error(r.corners, quad) < 0.1
+
+
+def coffee_views():
+    """A 128-px template of coffee() and a second view of it (rotated 3°, shifted, brightness
+    x0.75 + 15) on which a plain SSD refinement from the template's own position fails (its
+    finest solve runs out of steps, at a lower loss than the start's); and that start."""
+    import cv2
+    import skimage.color
+
+    first = skimage.color.rgb2gray(skimage.data.coffee()).astype(np.float32) * 255.0
+    h, w = first.shape
+    motion = cv2.getRotationMatrix2D((w / 2, h / 2), 3.0, 1.0)
+    motion[:, 2] += (-3.41, 16.74)
+    second = cv2.warpAffine(first, motion, (w, h), borderMode=cv2.BORDER_REFLECT) * 0.75 + 15.0
+    s, x0, y0 = 128, 182, 91
+    start = np.array([[x0, y0], [x0 + s - 1, y0], [x0 + s - 1, y0 + s - 1], [x0, y0 + s - 1]],
+                     np.float32)
+    return first[y0:y0 + s, x0:x0 + s], first, np.clip(second, 0.0, 255.0), start
+
+
+def test_failed_refinement_keeps_its_start_alone_and_under_vmap():
+    template, first, second, start = coffee_views()
+    failed = refine_corners(template, second, start, loss="ssd")
+    assert not bool(failed.success)
+    assert not bool(failed.level_success[-1])
+    np.testing.assert_array_equal(np.asarray(failed.corners), start)
+    assert float(failed.loss) == float(failed.initial_loss)
+    # batched with a refinement that succeeds (the same view, a start 2 px off)
+    images = np.stack([second, first])
+    starts = np.stack([start, start + np.float32(2.0)])
+    batched = jax.vmap(lambda i, c: refine_corners(template, i, c, loss="ssd"))(images, starts)
+    np.testing.assert_array_equal(np.asarray(batched.success), [False, True])
+    np.testing.assert_array_equal(np.asarray(batched.corners[0]), start)
+    assert corner_error(batched.corners[1], start) < 0.02
 
 
 def test_template_outside_image():
