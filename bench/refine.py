@@ -11,13 +11,23 @@ corners), OpenCV's default criteria (50 iterations, eps 1e-3) and gaussFiltSize=
 pre-blur). Variants: clean; noise (σ_n = 0.03 added to template and image independently);
 illumination (image · 1.3 + 0.1; persp_jax uses loss="zncc", ECC is invariant by construction);
 occlusion (a random square of 20 % of the template replaced by noise; persp_jax uses
-robust="charbonnier"); noise again with polish=False. Also: first-call compile time per
+robust="charbonnier"); noise again with polish=True.
+
+The protocol on perspective templates (`--protocol`, on camera, astronaut, coffee and chelsea in
+grey): the truth is a random quad (a square with every corner moved by up to 8 % of its side),
+the template is rendered from it exactly (float64 bilinear); kinds: clean; noise (0.02 on
+template and image independently); intcut (the template cut at an integer position, noise 0.02
+on both); photo (image x0.8 + 0.1, Gaussian blur 0.7 px, noise 0.01, JPEG q75; template JPEG
+q90); gamma (image^0.6); occlusion (20 % of the template replaced by noise). Per cell: ours with
+default options against ECC on the same trials, conv % / median error of the converged trials /
+median ms, then rows for non-default options. Also: first-call compile time per
 configuration, the per-item time of a jitted, vmapped batch of 64 (against ECC one by one on the
 same 64), and kornia's ImageRegistrator (Adam on L1 over 5 levels) on a few trials: it always
 starts from the identity, so it is given the image rectified by the initial corners and the
 residual homography is composed back.
 
-Run: python bench/refine.py [--trials 100] [--kornia-trials 3]
+Run: python bench/refine.py [--trials 100] [--kornia-trials 3] [--protocol] [--quick]
+(`--quick`: 20 trials, 128 px, σ = 2, 8, 16, the perspective protocol only)
 """
 
 from __future__ import annotations
@@ -36,11 +46,19 @@ import skimage.data
 import persp_jax as pj
 
 SIGMAS = (1, 2, 4, 8, 12, 16)
-VARIANTS = ("clean", "noise", "illumination", "occlusion", "noise-nopolish")
-OPTIONS = {"clean": {}, "noise": {}, "noise-nopolish": {"polish": False},
-           "illumination": {"loss": "zncc"},
+VARIANTS = ("clean", "noise", "illumination", "occlusion", "noise-polish")
+OPTIONS = {"clean": {}, "noise": {}, "noise-polish": {"polish": True}, "illumination": {},
            "occlusion": {"robust": "charbonnier"}}
 MARGIN = 40
+# The protocol on perspective templates (`bench_protocol`): data kinds, and the non-default
+# options printed beside the defaults for each (the defaults before 2026-12-17 first).
+PROTOCOL = ("clean", "noise", "intcut", "photo", "gamma", "occlusion")
+PROTOCOL_SIGMAS = (1, 2, 4, 8, 16)
+PROTOCOL_OPTIONS = {
+    "ssd+polish": {"loss": "ssd", "polish": True, "levels": 3},
+    "polish": {"polish": True},
+    "charbonnier 0.5": {"robust": "charbonnier", "robust_scale": 0.5},
+}
 
 
 def photographs() -> list[np.ndarray]:
@@ -138,6 +156,119 @@ def bench_accuracy(args, images, rng):
                       f" | {ot:.1f} | {et:.1f} | {ot / et:.2f} |", flush=True)
 
 
+def gray(a) -> np.ndarray:
+    return (skimage.color.rgb2gray(a) if a.ndim == 3 else a / 255.0).astype(np.float32)
+
+
+def protocol_photographs() -> list[np.ndarray]:
+    return [gray(getattr(skimage.data, name)())
+            for name in ("camera", "astronaut", "coffee", "chelsea")]
+
+
+def bilinear(image, x, y) -> np.ndarray:
+    """float64 bilinear samples of `image` at `(x, y)` (border clamped)."""
+    image = image.astype(np.float64)
+    h, w = image.shape
+    x, y = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    x0 = np.minimum(np.floor(x).astype(int), w - 2)
+    y0 = np.minimum(np.floor(y).astype(int), h - 2)
+    fx, fy = x - x0, y - y0
+    return ((1 - fy) * ((1 - fx) * image[y0, x0] + fx * image[y0, x0 + 1])
+            + fy * ((1 - fx) * image[y0 + 1, x0] + fx * image[y0 + 1, x0 + 1]))
+
+
+def render(image, quad, size) -> np.ndarray:
+    """The template whose corners land on `quad`: `image` sampled through its homography."""
+    src = rectangle_corners(0, 0, size).astype(np.float64)
+    h = cv2.getPerspectiveTransform(src.astype(np.float32), quad.astype(np.float32))
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float64)
+    p = h.astype(np.float64) @ np.stack([xs.ravel(), ys.ravel(), np.ones(size * size)])
+    return bilinear(image, p[0] / p[2], p[1] / p[2]).reshape(size, size).astype(np.float32)
+
+
+def jpeg(image, quality) -> np.ndarray:
+    u8 = np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
+    _, encoded = cv2.imencode(".jpg", u8, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return cv2.imdecode(encoded, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+
+
+class ProtocolTrial:
+    """One trial of the perspective protocol (float32 images; true corners float64)."""
+
+    def __init__(self, rng, images, size, sigma, kind):
+        image = images[rng.integers(len(images))]
+        h, w = image.shape
+        x0 = rng.uniform(MARGIN, w - size - MARGIN)
+        y0 = rng.uniform(MARGIN, h - size - MARGIN)
+        if kind == "intcut":
+            x0, y0 = int(x0), int(y0)
+            true = rectangle_corners(x0, y0, size).astype(np.float64)
+            template = image[y0:y0 + size, x0:x0 + size].copy()
+        else:
+            true = (rectangle_corners(0, 0, size).astype(np.float64) + (x0, y0)
+                    + rng.uniform(-0.08, 0.08, (4, 2)) * size)
+            template = render(image, true, size)
+        noise = {"noise": 0.02, "intcut": 0.02}.get(kind)
+        if noise:
+            template = template + rng.normal(0, noise, template.shape).astype(np.float32)
+            image = image + rng.normal(0, noise, image.shape).astype(np.float32)
+        elif kind == "photo":
+            image = cv2.GaussianBlur(0.8 * image + np.float32(0.1), (0, 0), 0.7)
+            image = jpeg(image + rng.normal(0, 0.01, image.shape).astype(np.float32), 75)
+            template = jpeg(template, 90)
+        elif kind == "gamma":
+            image = image ** np.float32(0.6)
+        elif kind == "occlusion":
+            side = int(round(np.sqrt(0.2) * size))
+            ox, oy = rng.integers(0, size - side, 2)
+            template[oy:oy + side, ox:ox + side] = rng.random((side, side)).astype(np.float32)
+        self.template, self.image = template.astype(np.float32), image.astype(np.float32)
+        self.true = true
+        self.start = (true + rng.normal(0, sigma, (4, 2))).astype(np.float32)
+
+
+def converged_summary(errors, times) -> str:
+    """conv % / median error of the converged trials / median ms."""
+    errors = np.asarray(errors)
+    conv = errors < 1.0
+    median = float(np.median(errors[conv])) if conv.any() else float("nan")
+    return f"{100 * conv.mean():.0f} % / {median:.3f} / {1e3 * np.median(times):.1f}"
+
+
+def bench_protocol(args, rng):
+    images = protocol_photographs()
+    size = 128
+    names = ["defaults", *PROTOCOL_OPTIONS]
+    configs = [{}, *PROTOCOL_OPTIONS.values()]
+    warm = ProtocolTrial(rng, images, size, 1.0, "clean")
+    for options in configs:
+        run_ours(warm, options)
+    print(f"\n## Perspective protocol ({size} px, trials={args.trials} per cell; each entry: "
+          "conv % (mean corner error < 1 px) / median error of the converged trials, px / "
+          "median ms per solve)")
+    print("| data | σ | ECC | ours (defaults) | err ours/ECC | time ours/ECC | "
+          + " | ".join(names[1:]) + " |")
+    print("|---|---|---|---|---|---|" + "---|" * (len(names) - 1))
+    for kind in args.protocol_kinds:
+        for sigma in args.protocol_sigmas:
+            trials = [ProtocolTrial(rng, images, size, sigma, kind) for _ in range(args.trials)]
+            # interleaved per trial: ECC, then every configuration of ours
+            errors = [[] for _ in range(len(configs) + 1)]
+            times = [[] for _ in range(len(configs) + 1)]
+            for trial in trials:
+                runs = [run_ecc(trial)] + [run_ours(trial, options) for options in configs]
+                for k, (c, dt) in enumerate(runs):
+                    errors[k].append(error(c, trial.true))
+                    times[k].append(dt)
+            cells = [converged_summary(e, t) for e, t in zip(errors, times, strict=True)]
+            conv = [np.asarray(e) < 1.0 for e in errors]
+            med = [np.median(np.asarray(e)[c]) if c.any() else np.nan
+                   for e, c in zip(errors, conv, strict=True)]
+            print(f"| {kind} | {sigma:g} | {cells[0]} | {cells[1]} | {med[1] / med[0]:.2f} | "
+                  f"{np.median(times[1]) / np.median(times[0]):.2f} | "
+                  + " | ".join(cells[2:]) + " |", flush=True)
+
+
 def bench_batch(images, rng, size=128, sigma=4.0, n=64):
     trials = [Trial(rng, images[:1], size, sigma, "clean") for _ in range(n)]
     templates = jnp.asarray(np.stack([t.template for t in trials]))
@@ -213,11 +344,24 @@ def main():
     parser.add_argument("--kornia-trials", type=int, default=3)
     parser.add_argument("--skip-batch", action="store_true")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--protocol", action="store_true",
+                        help="also run the perspective protocol (128 px)")
+    parser.add_argument("--protocol-kinds", nargs="+", default=list(PROTOCOL), choices=PROTOCOL)
+    parser.add_argument("--protocol-sigmas", type=float, nargs="+",
+                        default=list(PROTOCOL_SIGMAS))
+    parser.add_argument("--quick", action="store_true",
+                        help="the perspective protocol only, 20 trials, σ = 2, 8, 16")
     args = parser.parse_args()
+    if args.quick:
+        args.trials, args.protocol_sigmas = 20, [2.0, 8.0, 16.0]
     rng = np.random.default_rng(args.seed)
     images = photographs()
     print(f"# bench/refine.py — jax {jax.__version__} ({jax.default_backend()}), "
           f"OpenCV {cv2.__version__}, float32")
+    if args.protocol or args.quick:
+        bench_protocol(args, rng)
+    if args.quick:
+        return
     bench_accuracy(args, images, rng)
     if not args.skip_batch:
         bench_batch(images, rng)
