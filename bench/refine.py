@@ -240,9 +240,11 @@ def bench_protocol(args, rng):
     size = 128
     names = ["defaults", *PROTOCOL_OPTIONS]
     configs = [{}, *PROTOCOL_OPTIONS.values()]
-    warm = ProtocolTrial(rng, images, size, 1.0, "clean")
-    for options in configs:
-        run_ours(warm, options)
+    # compiled before timing: one program per image shape and configuration
+    for image in images:
+        warm = ProtocolTrial(rng, [image], size, 1.0, "clean")
+        for options in configs:
+            run_ours(warm, options)
     print(f"\n## Perspective protocol ({size} px, trials={args.trials} per cell; each entry: "
           "conv % (mean corner error < 1 px) / median error of the converged trials, px / "
           "median ms per solve)")
