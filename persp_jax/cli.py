@@ -843,7 +843,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                        f"{_library_default('max_steps')})")
         p.add_argument("--levels", type=_int_at_least(1), default=None, metavar="N",
                        help="Gaussian pyramid levels, coarse to fine (default: from the template "
-                       "size, 128 px: 3)")
+                       "size, 128 px: 4)")
         p.add_argument("--json", action="store_true", help="print the results as JSON (strict: "
                        "null for a number that is not finite)")
         p.add_argument("--no-progress", action="store_true",
