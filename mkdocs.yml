@@ -33,6 +33,7 @@ nav:
       - Differentiable warping: notebooks/02_differentiable_warping.ipynb
       - Corner refinement: notebooks/03_corner_refinement.ipynb
       - Training a homography layer: notebooks/04_homography_layer_training.ipynb
+      - From matches to corners: notebooks/05_matches_to_corners.ipynb
   # One `::: persp_jax.NAME` entry per public name (tests/test_docs.py checks them).
   - API reference:
       - api/index.md

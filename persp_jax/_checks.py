@@ -76,10 +76,11 @@ def as_array(x, name: str, *, allow_bool: bool = False):
     return a
 
 
-def check_trailing(x, name: str, trailing: tuple[int | None, ...], what: str):
+def check_trailing(x, name: str, trailing: tuple[int | None, ...], what: str, *,
+                   allow_bool: bool = False):
     """`x` as an array (see `as_array`), checked to end in the dims `trailing` (None matches any
     size); `what` is the expected shape as the message shows it."""
-    a = as_array(x, name)
+    a = as_array(x, name, allow_bool=allow_bool)
     shape = tuple(a.shape)
     ok = len(shape) >= len(trailing) and all(
         want is None or got == want
@@ -276,7 +277,7 @@ def check_memory(nbytes: float, name: str, what: str) -> None:
 # program's temporaries) for 2-D and 3-channel images. Run op by op, every intermediate of the
 # sampler is materialised; compiled, the sampling fuses into one loop.
 _WARP_BYTES_EAGER = {"nearest": (6.0, 1.5), "bilinear": (7.5, 4.0), "bicubic": (28.0, 40.0)}
-_WARP_BYTES_TRACED = {"nearest": (1.5, 1.0), "bilinear": (1.5, 1.0), "bicubic": (2.5, 1.0)}
+_WARP_BYTES_TRACED = {"nearest": (2.25, 1.0), "bilinear": (2.25, 1.0), "bicubic": (4.75, 0.5)}
 
 
 def warp_bytes(out_shape: tuple[int, int], batch: tuple[int, ...], channels: int, mode: str,

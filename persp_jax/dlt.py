@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -230,9 +231,9 @@ def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:
 
 
 def homography_from_points(
-    src: Real[ArrayLike, "*#batch N 2"],
-    dst: Real[ArrayLike, "*#batch N 2"],
-    weights: Real[ArrayLike, "*#batch N"] | None = None,
+    src: Real[ArrayLike, "*#batch N 2"] | Sequence,
+    dst: Real[ArrayLike, "*#batch N 2"] | Sequence,
+    weights: Real[ArrayLike, "*#batch N"] | Sequence | None = None,
     *,
     return_valid: bool = False,
 ) -> Float[Array, "*#batch 3 3"] | tuple[Float[Array, "*#batch 3 3"], Bool[Array, "*#batch"]]:
@@ -266,11 +267,11 @@ def homography_from_points(
 
 
 def check_correspondences(
-    src: Real[ArrayLike, "*#batch N 2"],
-    dst: Real[ArrayLike, "*#batch N 2"],
-    weights: Real[ArrayLike, "*#batch N"] | None = None,
+    src: Real[ArrayLike, "*#batch N 2"] | Sequence,
+    dst: Real[ArrayLike, "*#batch N 2"] | Sequence,
+    weights: Real[ArrayLike, "*#batch N"] | Sequence | None = None,
     *,
-    valid: Bool[ArrayLike, "*#batch N"] | None = None,
+    valid: Bool[ArrayLike, "*#batch N"] | Sequence | None = None,
 ) -> None:
     """Raise `ValueError` naming the first degenerate correspondence set; do nothing otherwise.
 
@@ -281,7 +282,8 @@ def check_correspondences(
     valid matches raises.
     """
     if valid is not None:
-        check_trailing(valid, "valid", (jnp.shape(src)[-2],), "(..., N) bool (one per match)")
+        check_trailing(valid, "valid", (jnp.shape(src)[-2],), "(..., N) bool (one per match)",
+                       allow_bool=True)
         v = np.asarray(valid, bool)
         count = v.sum(axis=-1)
         if (count < 4).any():

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+from collections.abc import Sequence
 from typing import ClassVar, Literal, get_args
 
 import equinox as eqx
@@ -197,8 +198,8 @@ def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike, shift: A
     return mean + shift, jnp.sqrt(var + floor)
 
 
-def template_statistics(template: Real[ArrayLike, "N C"], mask: Real[ArrayLike, " N"]
-                        ) -> tuple[Array, Array]:
+def template_statistics(template: Real[ArrayLike, "N C"] | Sequence,
+                        mask: Real[ArrayLike, " N"] | Sequence) -> tuple[Array, Array]:
     """The sums over the template alone that the built-in losses need: its own weight
     `K = max(Σ mask², 1)` `()` and its standard deviation under `mask²` `(C,)` (the SSD's unit).
 
@@ -335,7 +336,7 @@ def _as_robust(robust, robust_scale) -> AbstractRobust | None:
 
 
 def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | None = None,
-            robust_scale: float = 0.02) -> AbstractLoss:
+            robust_scale: float | Real[ArrayLike, ""] = 0.02) -> AbstractLoss:
     """The loss object that `loss`, `robust` and `robust_scale` name.
 
     **Arguments:**
@@ -370,14 +371,14 @@ def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | Non
 
 
 def photometric_residuals(
-    template: Real[ArrayLike, "*pixels C"],
-    warped: Real[ArrayLike, "*pixels C"],
-    mask: Real[ArrayLike, "*pixels"],
-    valid: Real[ArrayLike, "*pixels"],
+    template: Real[ArrayLike, "*pixels C"] | Sequence,
+    warped: Real[ArrayLike, "*pixels C"] | Sequence,
+    mask: Real[ArrayLike, "*pixels"] | Sequence,
+    valid: Real[ArrayLike, "*pixels"] | Sequence,
     *,
     loss: LossName | AbstractLoss = "ssd",
     robust: RobustName | AbstractRobust | None = None,
-    robust_scale: float = 0.02,
+    robust_scale: float | Real[ArrayLike, ""] = 0.02,
 ) -> Float[Array, " M"]:
     """Residuals `r` with `Σ r² = K · loss`, `K = max(Σ mask², 1)` (see the module doc): the
     loss `as_loss(loss, robust, robust_scale)` of the template values against warped ones.

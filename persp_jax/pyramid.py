@@ -17,12 +17,14 @@ apply it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import SupportsIndex
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
-from jaxtyping import ArrayLike, Float, Real
+from jaxtyping import ArrayLike, Float, Real, Shaped
 
 from ._checks import as_image, check_int, check_levels, compute_dtype
 
@@ -47,7 +49,8 @@ _BINOMIAL = (1.0, 4.0, 6.0, 4.0, 1.0)
 _BINOMIAL_TWICE = (1.0, 8.0, 28.0, 56.0, 70.0, 56.0, 28.0, 8.0, 1.0)
 
 
-def default_levels(height: int, width: int, coarsest: int = _DEFAULT_COARSEST) -> int:
+def default_levels(height: SupportsIndex, width: SupportsIndex,
+                   coarsest: SupportsIndex = _DEFAULT_COARSEST) -> int:
     """The number of pyramid levels for a template of `(height, width)` pixels.
 
     The largest `L` whose coarsest level keeps a side of at least `coarsest` pixels:
@@ -116,7 +119,7 @@ def blur_axes(x: Array, axes: tuple[int, int]) -> Array:
     return _blur_axis(_blur_axis(x, axes[0]), axes[1])
 
 
-def blur(image: Real[ArrayLike, "H W *C"]) -> Float[Array, "H W *C"]:
+def blur(image: Shaped[ArrayLike, "H W *C"] | Sequence) -> Float[Array, "H W *C"]:
     """The pyramid's binomial blur `(1, 4, 6, 4, 1) / 16` along both axes, without decimation
     (border reflected about the edge pixels): `cv2.GaussianBlur(image, (5, 5), 0)`'s kernel.
 
@@ -127,7 +130,7 @@ def blur(image: Real[ArrayLike, "H W *C"]) -> Float[Array, "H W *C"]:
     return blur_axes(img.astype(dtype), (0, 1)).astype(out_dtype)
 
 
-def pyr_down(image: Real[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
+def pyr_down(image: Shaped[ArrayLike, "H W *C"] | Sequence) -> Float[Array, "h w *C"]:
     """One pyramid step: binomial blur, then keep the even rows and columns.
 
     **Arguments:** `image`, shape `(H, W)` or `(H, W, C)`.
@@ -141,7 +144,8 @@ def pyr_down(image: Real[ArrayLike, "H W *C"]) -> Float[Array, "h w *C"]:
     return _blur_axis(_blur_axis(img.astype(dtype), 0, 2), 1, 2).astype(out_dtype)
 
 
-def gaussian_pyramid(image: Real[ArrayLike, "H W *C"], levels: int) -> list[Array]:
+def gaussian_pyramid(image: Shaped[ArrayLike, "H W *C"] | Sequence, levels: SupportsIndex
+                     ) -> list[Array]:
     """The Gaussian pyramid `[level 0 (the image), level 1, …, level levels-1]`.
 
     **Arguments:**
@@ -160,7 +164,7 @@ def gaussian_pyramid(image: Real[ArrayLike, "H W *C"], levels: int) -> list[Arra
     return pyramid
 
 
-def prefiltered_levels(image: Real[ArrayLike, "H W *C"], levels: int) -> list[Array]:
+def prefiltered_levels(image: Shaped[ArrayLike, "H W *C"] | Sequence, levels: int) -> list[Array]:
     """`gaussian_pyramid(blur(image), levels)[1:]`, the coarser levels of the pyramid of the
     blurred image, without the blurred image itself: level 1 takes the prefilter's blur and the
     pyramid's in one decimating 9-tap pass per axis (the binomial kernel convolved with itself).
@@ -179,11 +183,13 @@ def prefiltered_levels(image: Real[ArrayLike, "H W *C"], levels: int) -> list[Ar
     return [first] + gaussian_pyramid(first, levels - 1)[1:]
 
 
-def to_level(points: Real[ArrayLike, "*batch 2"], level: int) -> Float[Array, "*batch 2"]:
+def to_level(points: Real[ArrayLike, "*batch 2"] | Sequence, level: int
+             ) -> Float[Array, "*batch 2"]:
     """Level-0 pixel coordinates to level-`level` ones: `p / 2**level` (exact in binary)."""
     return jnp.asarray(points) * (0.5 ** level)
 
 
-def from_level(points: Real[ArrayLike, "*batch 2"], level: int) -> Float[Array, "*batch 2"]:
+def from_level(points: Real[ArrayLike, "*batch 2"] | Sequence, level: int
+               ) -> Float[Array, "*batch 2"]:
     """Level-`level` pixel coordinates to level-0 ones: `p * 2**level` (exact in binary)."""
     return jnp.asarray(points) * (2.0 ** level)

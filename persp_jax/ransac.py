@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -286,11 +287,11 @@ def _check_key(key) -> Array:
 
 
 def ransac_homography(
-    src: Float[ArrayLike, "N 2"],
-    dst: Float[ArrayLike, "N 2"],
-    key: Shaped[ArrayLike, "*k"],
+    src: Float[ArrayLike, "N 2"] | Sequence,
+    dst: Float[ArrayLike, "N 2"] | Sequence,
+    key: Shaped[ArrayLike, "*k"] | Sequence,
     *,
-    valid: Bool[ArrayLike, " N"] | None = None,
+    valid: Bool[ArrayLike, " N"] | Sequence | None = None,
     threshold: float = 3.0,
     confidence: float = 0.999,
     max_hypotheses: int = 4096,
@@ -345,7 +346,7 @@ def ransac_homography(
     if valid is None:
         v = jnp.ones(n, bool)
     else:
-        check_trailing(valid, "valid", (n,), f"({n},) (one flag per match)")
+        check_trailing(valid, "valid", (n,), f"({n},) (one flag per match)", allow_bool=True)
         v = jnp.asarray(valid)
         if v.ndim != 1 or v.dtype != jnp.bool_:
             raise (TypeError if v.dtype != jnp.bool_ else ValueError)(

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import functools
 import typing
+from collections.abc import Sequence
+from typing import SupportsIndex
 
 import equinox as eqx
 import jax
@@ -313,20 +315,20 @@ def _as_image(x, name: str):
 
 
 def refine_corners(
-    template: Real[ArrayLike, "h w *C"],
-    image: Real[ArrayLike, "H W *C"],
-    corners: Real[ArrayLike, "4 2"],
+    template: Real[ArrayLike, "h w *C"] | Sequence,
+    image: Real[ArrayLike, "H W *C"] | Sequence,
+    corners: Real[ArrayLike, "4 2"] | Sequence,
     *,
-    mask: Shaped[ArrayLike, "h w"] | None = None,
+    mask: Shaped[ArrayLike, "h w"] | Sequence | None = None,
     loss: LossName | AbstractLoss = "zncc",
     robust: RobustName | AbstractRobust | None = None,
-    robust_scale: float = 0.02,
-    levels: int | None = None,
+    robust_scale: float | Real[ArrayLike, ""] = 0.02,
+    levels: SupportsIndex | None = None,
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
-    rtol: float | None = None,
-    atol: float | None = None,
-    max_steps: int = _DEFAULT_MAX_STEPS,
-    min_coverage: float = 0.25,
+    rtol: float | Real[ArrayLike, ""] | None = None,
+    atol: float | Real[ArrayLike, ""] | None = None,
+    max_steps: SupportsIndex = _DEFAULT_MAX_STEPS,
+    min_coverage: float | Real[ArrayLike, ""] = 0.25,
     prefilter: bool = True,
     polish: bool = False,
 ) -> RefineResult:

@@ -37,6 +37,7 @@ reading K² pixels per point, plus a copy of the image for bicubic, `"reflection
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from typing import Literal, NamedTuple, get_args
 
 import jax
@@ -384,14 +385,14 @@ def image_is_finite(image: Array) -> Array:
 
 
 def sample(
-    image: Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "H W C"],
-    x: Real[ArrayLike, "*S"],
-    y: Real[ArrayLike, "*S"],
+    image: Shaped[ArrayLike, "H W"] | Sequence | Shaped[ArrayLike, "H W C"] | Sequence,
+    x: Real[ArrayLike, "*S"] | Sequence,
+    y: Real[ArrayLike, "*S"] | Sequence,
     *,
     mode: Mode = "bilinear",
     padding: Padding = "zeros",
-    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] = 0.0,
-    image_finite: bool | Bool[ArrayLike, ""] | None = None,
+    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] | Sequence = 0.0,
+    image_finite: bool | Bool[ArrayLike, ""] | Sequence | None = None,
 ) -> tuple[Float[Array, "*S C"] | Float[Array, "*S"], Bool[Array, "*S"]]:
     """Sample `image` at the real pixel coordinates `(x, y)`: differentiable, NaN-free.
 
@@ -484,7 +485,7 @@ def _fill_vector(fill_value, channels: int, dtype) -> Array:
 def sample_with_gradient(image: Float[ArrayLike, "H W C"], x: Float[ArrayLike, "*S"],
                          y: Float[ArrayLike, "*S"],
                          *, mode: Mode = "bilinear", padding: Padding = "border",
-                         image_finite: bool | Bool[ArrayLike, ""] | None = None,
+                         image_finite: bool | Bool[ArrayLike, ""] | Sequence | None = None,
                          ) -> tuple[Array, Array, Array]:
     """The sample of `sample` and its derivatives w.r.t. `x` and `y`, from one set of taps:
     `(values, d/dx, d/dy)`, each `S + (C,)`.

@@ -27,7 +27,8 @@ them outside `jit`.
 from __future__ import annotations
 
 import functools
-from typing import Literal, get_args
+from collections.abc import Sequence
+from typing import Literal, SupportsIndex, get_args
 
 import jax
 import jax.numpy as jnp
@@ -72,7 +73,7 @@ METHODS: tuple[str, ...] = get_args(Method)
 _SAFE_POINTS = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
 
 
-def adjugate(matrix: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def adjugate(matrix: Real[ArrayLike, "*batch 3 3"] | Sequence) -> Float[Array, "*batch 3 3"]:
     """The adjugate (transposed cofactor matrix) of 3×3 matrices.
 
     `adj(M) @ M = det(M) · I`, so for a homography `adj(H)` is its inverse up to scale (paper eq.
@@ -168,7 +169,7 @@ def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
     return q.astype(dtype), out_dtype
 
 
-def is_degenerate(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+def is_degenerate(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Bool[Array, "*batch"]:
     """Whether a quad has no homography: three corners (numerically) collinear, or NaN/Inf.
 
     With `p_k` the corners relative to corner 0, a quad is degenerate when one of the four
@@ -186,7 +187,7 @@ def is_degenerate(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     return widened_call(lambda q: _Conditioned(q, eps).degenerate, q)
 
 
-def is_convex(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
+def is_convex(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Bool[Array, "*batch"]:
     """Whether a non-degenerate quad is convex (all four corner turns have the same sign).
 
     Non-convex and self-intersecting ("bow-tie") quads still define a homography, and every
@@ -208,7 +209,7 @@ def is_convex(quad: Real[ArrayLike, "*batch 4 2"]) -> Bool[Array, "*batch"]:
     return widened_call(convex, q)
 
 
-def check_quad(quad: Real[ArrayLike, "*batch 4 2"], name: str = "quad") -> None:
+def check_quad(quad: Real[ArrayLike, "*batch 4 2"] | Sequence, name: str = "quad") -> None:
     """Raise `ValueError` naming the first degenerate quad in `quad`; do nothing otherwise.
 
     An eager helper for notebooks and scripts (it reads values, so it cannot run under `jit`; use
@@ -278,7 +279,7 @@ def _denormalise(m: Mat3, src, dst) -> Mat3:
     return m  # type: ignore[return-value]
 
 
-def square_to_quad(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+def square_to_quad(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Float[Array, "*batch 3 3"]:
     """The homography taking the unit square `(0,0),(1,0),(1,1),(0,1)` to `quad` (paper §4.1).
 
     Closed form, no linear solve. A parallelogram gives `H[2, 0] = H[2, 1] = 0` (an affine map)
@@ -302,7 +303,7 @@ def square_to_quad(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 
     return widened_call(synthesise, q).astype(out_dtype)
 
 
-def quad_to_square(quad: Real[ArrayLike, "*batch 4 2"]) -> Float[Array, "*batch 3 3"]:
+def quad_to_square(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Float[Array, "*batch 3 3"]:
     """The homography taking `quad` to the unit square (paper §4.2): the adjugate of
     `square_to_quad(quad)`.
 
@@ -342,8 +343,8 @@ def _linear_solve_normalised(src: Quad, dst: Quad) -> Mat3:
 
 
 def quad_to_quad(
-    src: Real[ArrayLike, "*#batch 4 2"],
-    dst: Real[ArrayLike, "*#batch 4 2"],
+    src: Real[ArrayLike, "*#batch 4 2"] | Sequence,
+    dst: Real[ArrayLike, "*#batch 4 2"] | Sequence,
     method: Method = "closed_form",
 ) -> Float[Array, "*#batch 3 3"]:
     """The homography `H` with `transform_points(H, src) = dst`: corner `k` of `src` to corner `k`
@@ -386,13 +387,14 @@ def quad_to_quad(
 
 
 def get_perspective_transform(
-    src: Real[ArrayLike, "*#batch 4 2"], dst: Real[ArrayLike, "*#batch 4 2"]
+    src: Real[ArrayLike, "*#batch 4 2"] | Sequence, dst: Real[ArrayLike, "*#batch 4 2"] | Sequence
 ) -> Float[Array, "*#batch 3 3"]:
     """`quad_to_quad(src, dst)` under the name that OpenCV and kornia use for it."""
     return quad_to_quad(src, dst)
 
 
-def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4 2"]:
+def template_corners(out_shape: tuple[SupportsIndex, SupportsIndex], dtype=float
+                     ) -> Float[Array, "4 2"]:
     """The corners of an `(h, w)` template at pixel centres: `(0,0), (w-1,0), (w-1,h-1), (0,h-1)`.
 
     The destination quad of `rectify` and of the refinement: `quad_to_quad(corners,
@@ -410,8 +412,8 @@ def template_corners(out_shape: tuple[int, int], dtype=float) -> Float[Array, "4
 
 
 def transform_points(
-    homography: Real[ArrayLike, "*#batch 3 3"],
-    points: Real[ArrayLike, "*#batch N 2"],
+    homography: Real[ArrayLike, "*#batch 3 3"] | Sequence,
+    points: Real[ArrayLike, "*#batch N 2"] | Sequence,
     *,
     return_valid: bool = False,
 ) -> Float[Array, "*#batch N 2"] | tuple[Float[Array, "*#batch N 2"], Bool[Array, "*#batch N"]]:
@@ -448,7 +450,8 @@ def transform_points(
     return (out, valid) if return_valid else out
 
 
-def paper_matrix(homography: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*batch 3 3"]:
+def paper_matrix(homography: Real[ArrayLike, "*batch 3 3"] | Sequence
+                 ) -> Float[Array, "*batch 3 3"]:
     """The paper's row-vector matrix `T = Hᵀ`, for which `[x' y' w'] = [u v 1] T`.
 
     Its entry `T[i-1, j-1]` is the paper's `a_ij` (`paper_coefficients` names them).
@@ -458,7 +461,7 @@ def paper_matrix(homography: Real[ArrayLike, "*batch 3 3"]) -> Float[Array, "*ba
     return jnp.swapaxes(as_matrix3(homography, "homography"), -1, -2)
 
 
-def paper_coefficients(homography: Real[ArrayLike, "*batch 3 3"]) -> dict[str, Array]:
+def paper_coefficients(homography: Real[ArrayLike, "*batch 3 3"] | Sequence) -> dict[str, Array]:
     """The paper's coefficients `{"a11": ..., ..., "a33": ...}` of `T = Hᵀ`, each of shape `(...)`.
 
     `a_ij = T[i-1, j-1] = H[j-1, i-1]`; e.g. `a31, a32` are the translation and `a13, a23` the

@@ -40,7 +40,8 @@ constant, so gradients are exact), so a huge or tiny finite scale of `H` changes
 
 from __future__ import annotations
 
-from typing import Literal, get_args
+from collections.abc import Sequence
+from typing import Literal, SupportsIndex, get_args
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +67,7 @@ BehindCamera = Literal["mask", "sample"]
 BEHIND_CAMERA: tuple[str, ...] = get_args(BehindCamera)
 
 # `(H, W)` or `(..., H, W, C)`: an array of rank >= 3 always ends in a channel axis
-Image = Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "*#batch H W C"]
+Image = Shaped[ArrayLike, "H W"] | Shaped[ArrayLike, "*#batch H W C"] | Sequence
 # shape `broadcast(batch) + out_shape (+ (C,))`: jaxtyping allows one variadic dim per string
 Warped = Float[Array, "..."]
 
@@ -219,12 +220,12 @@ def _warp(img, h, out_shape, channels_axis, mode, padding, fill_value, behind_ca
 
 def warp_perspective(
     image: Image,
-    H: Real[ArrayLike, "*#batch 3 3"],
-    out_shape: tuple[int, int],
+    H: Real[ArrayLike, "*#batch 3 3"] | Sequence,
+    out_shape: tuple[SupportsIndex, SupportsIndex],
     *,
     mode: Mode = "bilinear",
     padding: Padding = "zeros",
-    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] = 0.0,
+    fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] | Sequence = 0.0,
     behind_camera: BehindCamera = "mask",
     return_mask: bool = False,
 ) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
@@ -285,8 +286,8 @@ def warp_perspective(
 
 def rectify(
     image: Image,
-    quad: Real[ArrayLike, "*#batch 4 2"],
-    out_shape: tuple[int, int],
+    quad: Real[ArrayLike, "*#batch 4 2"] | Sequence,
+    out_shape: tuple[SupportsIndex, SupportsIndex],
     **warp_kwargs,
 ) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
     """Map the quad `quad` of `image` onto the whole `(h, w)` output.

@@ -216,7 +216,7 @@ def test_numpy_integers_are_sizes():
     assert pj.warp_perspective(IMAGE, H, (n, np.int32(6))).shape == (5, 6)
     assert pj.template_corners((n, n)).shape == (4, 2)
     assert len(pj.gaussian_pyramid(IMAGE, np.int64(2))) == 2
-    assert pj.default_levels(np.int64(128), 128) == 3
+    assert pj.default_levels(np.int64(128), 128) == pj.default_levels(128, 128)
 
 
 @pytest.mark.parametrize("bad", ["abc", complex, bool, object, "U3", 3])

@@ -70,8 +70,10 @@ def _check(case: str, result: dict) -> None:
     assert result["spec"].startswith(("P('batch'", "PartitionSpec('batch'")), result
     assert result["split"], result
     # refine's vmapped while loops stop when every element has converged: one all-reduce of the
-    # "still running" flag per iteration, no data moved
-    allowed = {"all-reduce"} if case.startswith("refine") else set()
+    # "still running" flag per iteration; the warp asks once whether every image of the batch is
+    # finite (to take the sampler's NaN-guarded path only then): one all-reduce of one flag. No
+    # data moved.
+    allowed = {"all-reduce"} if case.startswith(("refine", "warp_perspective")) else set()
     assert set(result["collectives"]) <= allowed, result
 
 
