@@ -235,7 +235,7 @@ def homography_from_points(
     dst: Real[ArrayLike, "*#batch N 2"] | Sequence,
     weights: Real[ArrayLike, "*#batch N"] | Sequence | None = None,
     *,
-    return_valid: bool = False,
+    return_valid: bool | np.bool_ = False,
 ) -> Float[Array, "*#batch 3 3"] | tuple[Float[Array, "*#batch 3 3"], Bool[Array, "*#batch"]]:
     """The least-squares homography `H` with `transform_points(H, src) ≈ dst`, from N ≥ 4
     correspondences: the normalised DLT (Hartley), weighted.

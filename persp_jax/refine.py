@@ -200,8 +200,8 @@ class _Options(eqx.Module):
     loss: AbstractLoss  # its array fields (a loss of the user's) are traced, the rest static
     max_steps: int = eqx.field(static=True)
     min_coverage: float = eqx.field(static=True)
-    prefilter: bool = eqx.field(static=True)
-    polish: bool = eqx.field(static=True)
+    prefilter: bool | np.bool_ = eqx.field(static=True)
+    polish: bool | np.bool_ = eqx.field(static=True)
 
 
 def _level_grid(height: int, width: int, level: int, dtype) -> Array:
@@ -329,8 +329,8 @@ def refine_corners(
     atol: float | Real[ArrayLike, ""] | None = None,
     max_steps: SupportsIndex = _DEFAULT_MAX_STEPS,
     min_coverage: float | Real[ArrayLike, ""] = 0.25,
-    prefilter: bool = True,
-    polish: bool = False,
+    prefilter: bool | np.bool_ = True,
+    polish: bool | np.bool_ = False,
 ) -> RefineResult:
     """Refine where a template's corners lie in an image, against a photometric loss.
 

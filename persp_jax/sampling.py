@@ -393,7 +393,7 @@ def sample(
     padding: Padding = "zeros",
     fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] | Sequence = 0.0,
     image_finite: bool | Bool[ArrayLike, ""] | Sequence | None = None,
-) -> tuple[Float[Array, "*S C"] | Float[Array, "*S"], Bool[Array, "*S"]]:
+) -> tuple[Float[Array, "..."], Bool[Array, "..."]]:  # S + (C,) and S: see below
     """Sample `image` at the real pixel coordinates `(x, y)`: differentiable, NaN-free.
 
     Pixel `[i, j]` has its centre at `x = j`, `y = i` (integer centres, OpenCV and kornia's

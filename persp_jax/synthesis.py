@@ -163,7 +163,7 @@ def _power_of_two_below(x: Array) -> Array:
     return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
 
 
-def _prepare_quad(quad: ArrayLike, name: str) -> tuple[Array, np.dtype]:
+def _prepare_quad(quad: ArrayLike | Sequence, name: str) -> tuple[Array, np.dtype]:
     q = as_points(quad, name, 4)
     dtype, out_dtype = compute_dtype(q.dtype)
     return q.astype(dtype), out_dtype
@@ -415,7 +415,7 @@ def transform_points(
     homography: Real[ArrayLike, "*#batch 3 3"] | Sequence,
     points: Real[ArrayLike, "*#batch N 2"] | Sequence,
     *,
-    return_valid: bool = False,
+    return_valid: bool | np.bool_ = False,
 ) -> Float[Array, "*#batch N 2"] | tuple[Float[Array, "*#batch N 2"], Bool[Array, "*#batch N"]]:
     """Apply homographies to points, with the perspective divide.
 
@@ -451,7 +451,7 @@ def transform_points(
 
 
 def paper_matrix(homography: Real[ArrayLike, "*batch 3 3"] | Sequence
-                 ) -> Float[Array, "*batch 3 3"]:
+                 ) -> Real[Array, "*batch 3 3"]:
     """The paper's row-vector matrix `T = Hᵀ`, for which `[x' y' w'] = [u v 1] T`.
 
     Its entry `T[i-1, j-1]` is the paper's `a_ij` (`paper_coefficients` names them).

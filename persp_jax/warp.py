@@ -45,6 +45,7 @@ from typing import Literal, SupportsIndex, get_args
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Real, Shaped
 
@@ -227,7 +228,7 @@ def warp_perspective(
     padding: Padding = "zeros",
     fill_value: Real[ArrayLike, ""] | Real[ArrayLike, " C"] | Sequence = 0.0,
     behind_camera: BehindCamera = "mask",
-    return_mask: bool = False,
+    return_mask: bool | np.bool_ = False,
 ) -> Warped | tuple[Warped, Bool[Array, "*#batch h w"]]:
     """Warp `image` by the homography `H`: `out[y, x] = image sampled at H⁻¹(x, y)`.
 
