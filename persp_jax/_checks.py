@@ -314,11 +314,28 @@ def widened_call(fn, *arrays: Array):
     if dtype != jnp.float32 or jax.default_backend() not in ("cpu", "gpu", "cuda", "rocm"):
         return fn(*arrays)
 
+    def in_float64(*xs):
+        out = fn(*(x.astype(jnp.float64) for x in xs))
+        return jax.tree.map(lambda o: o.astype(dtype) if o.dtype == jnp.float64 else o, out)
+
+    # Batched inside the float64 context: a `jax.vmap` applied from outside to a traced program
+    # (`jax.vmap(jax.jit(...))`) would batch its float64 operations after the context has closed,
+    # where some of them come out float32 and no longer fit together.
+    @jax.custom_batching.custom_vmap
+    def widened(*xs):
+        with jax.enable_x64(True):
+            return in_float64(*xs)
+
+    @widened.def_vmap
+    def _(axis_size, in_batched, *xs):
+        with jax.enable_x64(True):
+            out = jax.vmap(in_float64, in_axes=tuple(0 if b else None for b in in_batched),
+                           axis_size=axis_size)(*xs)
+        return out, jax.tree.map(lambda _: True, out)
+
     @jax.custom_jvp
     def precise(*xs):
-        with jax.enable_x64(True):
-            out = fn(*(x.astype(jnp.float64) for x in xs))
-            return jax.tree.map(lambda o: o.astype(dtype) if o.dtype == jnp.float64 else o, out)
+        return widened(*xs)
 
     @precise.defjvp
     def precise_jvp(primals, tangents):

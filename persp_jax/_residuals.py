@@ -160,7 +160,7 @@ class LevelResidual(eqx.Module):
 
     def validity(self, x: Array, y: Array, finite: Array, data: LevelData) -> Array:
         """The samples' validity `(N,)` at the level positions `x`, `y`: 0 outside the image (or
-        where the position is not finite), ramping to 1 over `_BORDER_RAMP` inside it."""
+        where `finite` is False: the position, or the sample, is not finite), ramping to 1 over `_BORDER_RAMP` inside it."""
         height, width = data.image.shape[:2]
         inside = _ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y)
         return jnp.where(finite, inside, 0.0)
@@ -172,6 +172,18 @@ class LevelResidual(eqx.Module):
         grid = values.reshape(*values.shape[:-2], *self.blur_grid, values.shape[-1])
         return blur_axes(grid, (-3, -2)).reshape(values.shape)
 
+    def finite_samples(self, values: Array, finite: Array) -> tuple[Array, Array]:
+        """`values` `(N, C)` with those that are not finite (they weigh a NaN or Inf image pixel)
+        set to 0, and `finite` `(N,)` cleared there, and where a blur over `blur_grid` takes such
+        a sample in: these pixels leave the loss as those outside the image do (a validity of 0
+        alone would not stop a NaN: 0·NaN is NaN)."""
+        ok = jnp.all(jnp.isfinite(values), axis=-1)
+        values = jnp.where(ok[:, None], values, 0.0)
+        if self.blur_grid is not None:
+            # the blur's smallest 2-D tap weighs 1/256: any lost sample takes the sum under 1
+            ok = self.smoothed(ok[:, None].astype(values.dtype))[:, 0] > 1.0 - 1.0 / 512
+        return values, finite & ok
+
     def warped(self, y: Array, data: LevelData) -> tuple[Array, Array]:
         """The image values where the template pixels land `(N, C)` (blurred over `blur_grid`,
         if any), and their validity `(N,)`.
@@ -182,6 +194,7 @@ class LevelResidual(eqx.Module):
         positions, finite = self.positions(self.homography(y), data)
         x, y_pos = positions.T
         values, _ = sample(data.image, x, y_pos, mode=self.mode, padding=self.padding)
+        values, finite = self.finite_samples(values, finite)
         return self.smoothed(values), self.validity(x, y_pos, finite, data)
 
     def __call__(self, y: Array, data: LevelData) -> Array:
@@ -296,6 +309,8 @@ class LevelResidual(eqx.Module):
         values, d_values_x, d_values_y = sample_with_gradient(data.image, x, y_pos,
                                                               mode=self.mode,
                                                               padding=self.padding)
+        # (the sampler's derivatives of a non-finite value are 0 already)
+        values, finite = self.finite_samples(values, finite)
         valid = self.validity(x, y_pos, finite, data)
         # every per-pixel sample as one buffer too: else the sampling (its gathers included) is
         # recomputed inside each consumer

@@ -36,6 +36,10 @@ above the rounding of float64 eigenvalues): a leave-one-out 2×2 covariance of t
 with eigenvalue ratio below `tol`, or a second-smallest eigenvalue of the normal matrix below `tol`
 times its largest. `homography_from_points(..., return_valid=True)` flags them under `jit`;
 `check_correspondences` raises outside it, saying why.
+
+Magnitudes: the normalisation takes its moments of the points scaled by a power of two, so that
+no sum of squares overflows; float32 values and gradients stay finite for coordinates up to
+~1e30 (beyond, the homography's own entries approach float32's largest value).
 """
 
 from __future__ import annotations
@@ -82,18 +86,30 @@ def _hartley(points: Array, weights: Array, total: Array) -> tuple[Array, Mat3, 
     distance of √2 from it; also return the similarity `T` that does it and `T⁻¹`.
 
     Unlike synthesis's conditioning, this scale is smooth and carries gradient: the DLT fit of more
-    than four noisy points depends on the normalisation.
+    than four noisy points depends on the normalisation. The moments are taken of the points
+    scaled by a power of two (exact) that brings the largest coordinate to `[0.5, 1)`: a sum of
+    squares of coordinates beyond ~1e19 would overflow float32 (and its gradient be NaN).
     """
-    centre = jnp.sum(weights[..., None] * points, axis=-2) / total[..., None]
-    centred = points - centre[..., None, :]
+    largest = jax.lax.stop_gradient(jnp.max(jnp.abs(points), axis=(-2, -1)))
+    # frexp's exponent e has largest = m·2^e, m in [0.5, 1); 0 for 0. Clipped so that 2^-e is
+    # finite for subnormal input in float32.
+    exponent = jnp.clip(jnp.frexp(largest)[1], -120, 120)
+    unit = jnp.ldexp(jnp.ones_like(largest), -exponent)  # 2^-e
+    scaled = points * unit[..., None, None]
+    centre = jnp.sum(weights[..., None] * scaled, axis=-2) / total[..., None]
+    centred = scaled - centre[..., None, :]
     radius = _safe_sqrt(jnp.sum(centred * centred, axis=-1))
     mean_radius = jnp.sum(weights * radius, axis=-1) / total
     # all points at one place: any scale keeps the arithmetic finite (the set is flagged)
     mean_radius = jnp.where(mean_radius > jnp.finfo(points.dtype).tiny, mean_radius, 1.0)
-    s = math.sqrt(2.0) / mean_radius  # a Python float: an np.float64 would promote under vmap
+    root2 = math.sqrt(2.0)  # a Python float: an np.float64 would promote under vmap
+    s = root2 / mean_radius
+    # in the original units: the scale s·2^-e and the centre c·2^e; the inverse scale as a
+    # quotient of its own (the derivative of 1/(s·2^-e) would square a tiny number)
     cx, cy = centre[..., 0], centre[..., 1]
-    forward = ((s, 0, -s * cx), (0, s, -s * cy), (0, 0, 1))
-    inverse = ((1 / s, 0, cx), (0, 1 / s, cy), (0, 0, 1))
+    inverse_scale = mean_radius / (root2 * unit)
+    forward = ((s * unit, 0, -s * cx), (0, s * unit, -s * cy), (0, 0, 1))
+    inverse = ((inverse_scale, 0, cx / unit), (0, inverse_scale, cy / unit), (0, 0, 1))
     return centred * s[..., None, None], forward, inverse  # type: ignore[return-value]
 
 

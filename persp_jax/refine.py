@@ -229,6 +229,11 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     corners = jnp.asarray(corners, dtype)
     height, width, channels = template.shape
     mask = jnp.ones((height, width), dtype) if mask is None else jnp.asarray(mask, dtype)
+    # a non-finite template pixel (or weight) is a masked-out one: it would make every residual
+    # of the ZNCC's sums, and the blurred levels around it, NaN
+    usable = jnp.all(jnp.isfinite(template), axis=-1) & jnp.isfinite(mask)
+    template = jnp.where(usable[..., None], template, 0.0)
+    mask = jnp.where(usable, mask, 0.0)
     # The coarser levels: with `prefilter`, as ECC's gaussFiltSize, of the images lightly blurred,
     # which smooths the kinks that the bilinear interpolant of a noisy image puts into the loss.
     def coarser(x):

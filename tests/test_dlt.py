@@ -231,6 +231,25 @@ def test_degenerate_sets_are_flagged_zero_and_have_finite_gradients():
         np.testing.assert_array_equal(g[:-1], 0.0)
 
 
+def test_float32_gradients_at_large_coordinates_are_finite():
+    # sets whose spread, offset and destination scale are each 1e-3 to 1e30 (the normalisation's
+    # sums of squares would overflow float32 beyond ~1e19); many are degenerate in float32 (a
+    # spread far below the offset): flagged, with zero gradients
+    rng = np.random.default_rng(12)
+    n_sets = 256
+    spread, offset, scale = (10.0 ** rng.uniform(-3, 30, (3, n_sets, 1, 1)))
+    src = rng.normal(size=(n_sets, 8, 2)) * spread + rng.normal(size=(n_sets, 1, 2)) * offset
+    dst = rng.normal(size=(n_sets, 8, 2)) * scale
+    src, dst = src.astype(np.float32), dst.astype(np.float32)
+    h, valid = fit(src, dst, return_valid=True)
+    assert np.all(np.isfinite(np.asarray(h)))
+    assert 0 < int(np.sum(valid)) < n_sets
+    grads = grad_fit(src, dst, np.ones((n_sets, 8), np.float32), np.ones((3, 3), np.float32))
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+        np.testing.assert_array_equal(np.asarray(g)[~np.asarray(valid)], 0.0)
+
+
 @pytest.mark.parametrize("name", list(_DEGENERATE))
 def test_check_correspondences_raises(name):
     src, dst, weights = _DEGENERATE[name]

@@ -207,6 +207,42 @@ def test_failed_refinement_keeps_its_start_alone_and_under_vmap():
     assert corner_error(batched.corners[1], start) < 0.02
 
 
+@pytest.mark.parametrize("where", ["image corner", "image edge", "under the template",
+                                   "template", "image Inf"])
+def test_non_finite_pixels_leave_the_loss(where):
+    # a NaN or Inf pixel takes out only the samples that weigh it: the refinement still finds
+    # the template, and gradients w.r.t. the corners and the image stay finite
+    template, image = TEMPLATE.copy(), IMAGE.copy()
+    true, c0 = TRUE.copy(), starts(1, 2.0, seed=11)[0]
+    if where in ("image corner", "image edge"):
+        # a crop that the template overhangs at its top-left corner by 3 and 2 pixels
+        image = IMAGE[Y0 + 2:, X0 + 3:].copy()
+        shift = np.float32([X0 + 3, Y0 + 2])
+        true, c0 = true - shift, c0 - shift
+        image[(0, 0) if where == "image corner" else (0, 20)] = np.nan
+    elif where == "under the template":
+        image[Y0 + 20, X0 + 30] = np.nan
+    elif where == "template":
+        template[5, 40] = np.nan
+    else:
+        image[Y0 + 20, X0 + 30] = np.inf
+    r = refine_corners(template, image, c0)
+    assert bool(r.success)
+    assert corner_error(r.corners, true) < 0.05
+    for leaf in jax.tree.leaves(r):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+
+    if where not in ("image corner", "under the template"):
+        return  # (each gradient compiles the implicit adjoint: two image shapes suffice)
+
+    def through(image, corners):
+        return jnp.sum(refine_corners(template, image, corners).corners)
+
+    g_image, g_corners = jax.grad(through, argnums=(0, 1))(jnp.asarray(image), jnp.asarray(c0))
+    assert np.all(np.isfinite(np.asarray(g_image))) and float(jnp.abs(g_image).sum()) > 0
+    assert np.all(np.isfinite(np.asarray(g_corners)))
+
+
 def test_template_outside_image():
     c0 = TRUE + np.float32(1000.0)
     r = refine_corners(TEMPLATE, IMAGE, c0)
