@@ -397,6 +397,11 @@ def refine_corners(
     low its loss (it may be a collapsed quad). Every field is finite for finite inputs, including a
     template wholly outside the image.
 
+    **Non-finite pixels:** a NaN or Inf image pixel takes out of the loss only the samples that
+    weigh it (as if they lay outside the image; at the blurred finest level, also the template
+    pixels whose blur takes such a sample in); a NaN or Inf template pixel or mask weight counts
+    as masked out. The result and its gradients stay finite.
+
     **Dtypes:** computed in the promoted dtype of the inputs (integer images: the default float
     dtype; float16/bfloat16: float32), which is also the result's.
 
