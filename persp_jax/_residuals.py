@@ -160,7 +160,8 @@ class LevelResidual(eqx.Module):
 
     def validity(self, x: Array, y: Array, finite: Array, data: LevelData) -> Array:
         """The samples' validity `(N,)` at the level positions `x`, `y`: 0 outside the image (or
-        where `finite` is False: the position, or the sample, is not finite), ramping to 1 over `_BORDER_RAMP` inside it."""
+        where `finite` is False: the position, or the sample, is not finite), ramping to 1 over
+        `_BORDER_RAMP` inside it."""
         height, width = data.image.shape[:2]
         inside = _ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y)
         return jnp.where(finite, inside, 0.0)

@@ -171,7 +171,8 @@ def test_custom_loss_jacobian_matches_reverse_mode_and_finite_differences():
     # filter_jit: the residual holds a JAX array (the loss's scale)
     r, jac = eqx.filter_jit(residual.value_and_jacobian)(corners, data)
     assert r.shape == ((S - 1) ** 2 * 2 * 2,) and jac.shape == (8, r.size)
-    reverse = eqx.filter_jit(lambda res, y, d: jax.jacrev(res)(y, d))(residual, corners, data).reshape(r.size, 8).T
+    reverse = eqx.filter_jit(lambda res, y, d: jax.jacrev(res)(y, d))(residual, corners, data)
+    reverse = reverse.reshape(r.size, 8).T
     np.testing.assert_allclose(jac, reverse, rtol=1e-9, atol=1e-12)
     step = 1e-6
     for k in (0, 5):
