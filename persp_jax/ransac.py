@@ -75,7 +75,7 @@ from .warp import template_corners
 __all__ = ["RansacResult", "ransac_homography"]
 
 # √(χ²₄ quantile at 0.99): the residual at which MAGSAC++ gives a match zero weight, in σ_max;
-# σ_max is `threshold` itself (threshold / 3.64 gave 1.1-1.6x larger errors at 1 px noise).
+# σ_max is `threshold` itself (threshold / 3.64 gave larger errors at 1 px noise).
 _SIGMA_QUANTILE = 3.64
 _X_K = _SIGMA_QUANTILE**2 / 2
 _SIGMA_MAX_PER_THRESHOLD = 1.0

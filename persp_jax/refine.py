@@ -68,12 +68,11 @@ _DEFAULT_TOLERANCES = {
 _DEFAULT_MAX_STEPS = 40
 # With the default solver, every solve but the last (the coarser pyramid levels') uses
 # tolerances this much looser: they only need to bring the corners well inside the next level's
-# basin, and a solve's last few steps gain little. 128 px, σ = 4: 13.1 ms with 10x, 11.2 ms with
-# 100x, with the same convergence.
+# basin, and a solve's last few steps gain little (the same convergence, in less time).
 _COARSE_TOLERANCE_FACTOR = 100.0
 # ... and the maximum norm in their Cauchy test: with the root mean square (as the last solve)
-# they took more steps, at any factor tried (1, 3, 10, 100x), and the batched refinement (then
-# stepped in lockstep, waiting for its slowest item) 1.1-2x longer.
+# they took more steps at any looser factor, and the batched refinement (then stepped in
+# lockstep, waiting for its slowest item) took longer.
 _COARSE_NORM = optx.max_norm
 
 
@@ -117,9 +116,8 @@ def _solve_per_item(inputs):
     """optimistix's primal solve (`inputs`: its inputs, then its function and its while loop).
 
     Under `jax.vmap` on one CPU device it loops over the batch (`lax.map`), where a batched
-    solve would step every item until the slowest one converges: at the three levels of 64
-    refinements of 128 px, 18, 25 and 6 steps against 6.7, 4.9 and 3.3 on average, and each
-    batched step cost more per item than an unbatched one (1.46 vs 1.1 ms at the finest level).
+    solve would step every item until the slowest one converges (several times the average
+    number of steps), and each batched step costs more per item than an unbatched one.
     On a GPU (whose parallelism is across the batch) or several devices it stays batched.
     """
     *inputs, primal_fn, while_loop = inputs
@@ -147,7 +145,7 @@ def _solve_per_item(inputs):
             in_axes = jax.tree.map(lambda b: 0 if b else None, batched)
             return jax.vmap(solve, in_axes=(in_axes,), axis_size=axis_size)(dynamic)
 
-        # chosen when tracing (`lax.platform_dependent` would compile both: +5 s)
+        # chosen when tracing (`lax.platform_dependent` would compile both)
         out = (one_by_one if _loops_over_batches() else lockstep)(dynamic)
         return out, jax.tree.map(lambda _: True, out)
 
@@ -176,12 +174,10 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | N
     residuals' changes are under the tolerances. The root mean square (the default) asks that
     of the residuals as a whole; optimistix's own default, the maximum over them, waited for
     every pixel of the template (each one moves with its own image gradient), taking a few more
-    steps for no better corners: 128 px, finest levels of 64 refinements 4.4 -> 3.3 steps, the
-    median error unchanged (0.0000 px), and noisy images 2x faster. At a solve's first
+    steps for no better corners, and much longer on noisy images. At a solve's first
     evaluation the test compares the residuals with zero, so a start that already fits to an RMS
     residual under `atol` (a loss under ~1e-6) is kept as it is: on clean images the corners
-    then end within ~0.01 px of the optimum (notebook 03: median 6e-5 to 4e-3 px; with
-    `refine_corners(..., atol=1e-4)` 1e-5 to 2e-4 px).
+    then end within ~0.01 px of the optimum (a smaller `atol` gets closer).
     Cached, so that the same arguments give the same object and no recompilation.
     """
     dtype = jnp.dtype(dtype)
@@ -223,7 +219,7 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     # the conversions happen here, compiled, rather than as eager operations in
-    # `refine_corners`, whose dispatch cost ~1 ms per call
+    # `refine_corners`, whose op-by-op dispatch costs more than the rest of a small refinement
     dtype = options.dtype
     template, image = _as_hwc(template).astype(dtype), _as_hwc(image).astype(dtype)
     corners = jnp.asarray(corners, dtype)
@@ -370,13 +366,13 @@ def refine_corners(
       from the normal equations that the residual forms itself
       (`NormalEquationsLevenbergMarquardt`; `optimistix.LevenbergMarquardt` with the same
       tolerances and `norm=optimistix.rms_norm` runs the same iteration, in float64 step for
-      step, at 1.7-2x the time: 128-256 px, σ = 4, float32). Reuse the same object across calls
-      to avoid recompiling. `rtol`, `atol` only apply to the default solver.
+      step, in more time: it linearises the residual for every step). Reuse the same object
+      across calls to avoid recompiling. `rtol`, `atol` only apply to the default solver.
     - `prefilter`: blur template and image before building the pyramids (the pyramid's 5-tap
       binomial kernel, as ECC's `gaussFiltSize=5`), which keeps noisy images from stalling the
       solver; the outer template pixels of every blurred level are down-weighted. The finest
       level never sees the image blurred before the warp: that blur does not commute with a
-      perspective warp, and its optimum would be biased (0.05–0.6 px seen); `polish` says how
+      perspective warp, and its optimum would be biased by a fraction of a pixel; `polish` says how
       the finest level is solved instead.
     - `polish`: the final solve (with `prefilter`). `False` (the default) blurs the warped image
       in the template's frame (and the template alike) at the finest level: the optimum stays
@@ -384,7 +380,7 @@ def refine_corners(
       the finest level on the unfiltered images: exact and a little faster on clean images, but
       on noisy ones the solve fits the noise, drawn towards half-pixel shifts where bilinear
       interpolation averages it (a template cut at an integer position from a noisy image ends
-      ~0.3 px off, against ~0.1 px blurred). The default is the one that is right on noisy,
+      several times further off than with the blur). The default is the one that is right on noisy,
       compressed photographs, and as exact on clean ones.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
