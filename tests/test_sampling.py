@@ -74,7 +74,7 @@ def _exact_bilinear(image, x, y, padding, fill=0.0):
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS))
+@pytest.mark.parametrize("mode,padding", list(itertools.product(MODES, PADDINGS)))
 def test_integer_centres_are_pixels(mode, padding):
     i, j = np.meshgrid(np.arange(7), np.arange(9), indexing="ij")
     values, valid = sample(IMAGE, j.astype(float), i.astype(float), mode=mode, padding=padding)
@@ -89,7 +89,7 @@ def test_bilinear_matches_exact_reference(padding):
     np.testing.assert_allclose(values, _exact_bilinear(IMAGE, X, Y, padding, fill), atol=1e-12)
 
 
-@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS))
+@pytest.mark.parametrize("mode,padding", list(itertools.product(MODES, PADDINGS)))
 def test_matches_torch_grid_sample(mode, padding):
     # torch's grid_sample works in normalised coordinates: keep the far-away points moderate
     x, y = X[:-1], Y[:-1]
@@ -346,7 +346,7 @@ def test_bad_arguments():
         sample(IMAGE.astype(complex), X, Y)
 
 
-@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS[:3]))
+@pytest.mark.parametrize("mode,padding", list(itertools.product(MODES, PADDINGS[:3])))
 def test_sample_with_gradient_matches_the_jvp(mode, padding):
     # the refinement's Jacobian reads the derivatives from `sample_with_gradient`: they must be
     # the ones `sample`'s own JVP gives, value included

@@ -47,7 +47,7 @@ def all_warps():
     return warps(ASTRONAUT, H)
 
 
-@pytest.mark.parametrize("mode,padding", itertools.product(MODES, PADDINGS))
+@pytest.mark.parametrize("mode,padding", list(itertools.product(MODES, PADDINGS)))
 def test_matches_kornia(all_warps, mode, padding):
     expected = _kornia_warp(ASTRONAUT, H, OUT_SHAPE, mode, padding)
     np.testing.assert_allclose(all_warps[mode, padding], expected, rtol=0, atol=1e-10)
