@@ -13,20 +13,21 @@ the first KORNIA_TRIALS trials of each setting only (it is slow).
 """
 
 import argparse
+import os
 import time
 
-import cv2
-import jax
-import kornia
-import numpy as np
-import skimage.data
-import torch
+# torch's OpenMP threads otherwise spin after each of kornia's calls, and XLA's calls made in the
+# next second or so ran 1.5-2x slower beside them
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import persp_jax as pj
+import cv2  # noqa: E402
+import jax  # noqa: E402
+import kornia  # noqa: E402
+import numpy as np  # noqa: E402
+import skimage.data  # noqa: E402
+import torch  # noqa: E402
 
-# float32 matches throughout; x64 on only because a vmapped float32 weighted DLT inside a loop
-# fails to trace without it (a dtype clash in the float64-widened fit, to be fixed in dlt.py)
-jax.config.update("jax_enable_x64", True)
+import persp_jax as pj  # noqa: E402
 
 BATCH = 32
 KORNIA_TRIALS = 4  # kornia takes 0.5-1.5 s a pair here: its figures are from the first 4
@@ -91,10 +92,14 @@ def outlier_ratio(src, dst, h_true):
     return float(np.mean(np.linalg.norm(proj - dst, axis=1) > THRESHOLD))
 
 
+# Each method returns its homography and the seconds its own call took (inputs prepared first).
+
+
 def opencv(method):
     def run(src, dst, _):
+        t = time.perf_counter()
         h, _ = cv2.findHomography(src, dst, method, THRESHOLD, maxIters=10000, confidence=0.999)
-        return h
+        return h, time.perf_counter() - t
     return run
 
 
@@ -102,8 +107,10 @@ _KORNIA = kornia.geometry.ransac.RANSAC("homography", inl_th=THRESHOLD, max_iter
 
 
 def kornia_ransac(src, dst, _):
-    h, _ = _KORNIA(torch.from_numpy(src), torch.from_numpy(dst))
-    return h.numpy()
+    s, d = torch.from_numpy(src), torch.from_numpy(dst)
+    t = time.perf_counter()
+    h, _ = _KORNIA(s, d)
+    return h.numpy(), time.perf_counter() - t
 
 
 _OURS = jax.jit(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v).homography)
@@ -121,8 +128,11 @@ def pad(src, dst, n):
 
 def ours_factory(n_pad):
     def run(src, dst, seed):
-        s, d, v = pad(src, dst, n_pad)
-        return np.asarray(jax.block_until_ready(_OURS(s, d, jax.random.key(seed), v)))
+        s, d, v = (jax.device_put(x) for x in pad(src, dst, n_pad))
+        key = jax.random.key(seed)
+        t = time.perf_counter()
+        h = jax.block_until_ready(_OURS(s, d, key, v))
+        return np.asarray(h), time.perf_counter() - t
     return run
 
 
@@ -156,7 +166,7 @@ def evaluate(trials, n_pad, label, rows):
     for m, fn in methods.items():
         for i, (src, dst, h_true, shape) in enumerate(trials[: KORNIA_TRIALS if m == "kornia"
                                                               else None]):
-            h, t = timed(fn, src, dst, i)
+            h, t = fn(src, dst, i)
             errors[m].append(corner_error(h, h_true, shape))
             times[m].append(t)
         if m == "ours":

@@ -29,6 +29,11 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    *soft inlier count* `Σ (1 - loss(x_i) / loss(x_k))` over the valid matches: a perfect match
    counts 1, one beyond `3.64·threshold` counts 0, and between, a match counts by how plausible
    its error is under every noise level at once. No σ to tune; `threshold` is the scale.
+   A match whose image lies at or near the line at infinity of a hypothesis counts 0.
+   *Preemptive scoring* (after Nistér, ICCV 2003): with more than 256 matches, a batch's
+   samples are first scored on 128 valid matches drawn at random once per call, and only the
+   best 8 of each batch are scored on all of them; a sample near the truth stands out on 128
+   matches as clearly as on all, and the scoring costs a fraction.
 4. **Local optimisation: σ-consensus++.** The best hypothesis of a batch, when it beats every
    sample scored before it (as in LO-RANSAC), is refined by iteratively re-weighted least
    squares: `refine_iterations` weighted DLTs (`homography_from_points`), each weighted by
@@ -41,11 +46,12 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    `log(1 - confidence) / log(1 - ε⁴)` hypotheses have been drawn, or at `max_hypotheses`
    (a multiple of `batch_size`). It is a `lax.while_loop` over batches, so a vmapped batch of
    pairs runs until its slowest pair stops, each pair keeping the result it had when it stopped.
-6. **The final estimate** is recomputed outside the search loop from the best sample's four
-   matches, by the same σ-consensus++ iterations: so it is a differentiable function of the
-   matches (the choice of the sample is piecewise constant; everything after it is smooth but
-   for the weights' kink at `r = 3.64·threshold`), and its gradient, through the soft weights of
-   the final weighted DLT, is finite.
+6. **The final estimate** is the local optimisation of the best sample, a differentiable
+   function of the matches: the choice of the sample is piecewise constant, and everything
+   after it (`quad_to_quad` of its four matches, then the σ-consensus++ iterations) is smooth
+   but for the weights' kink at `r = 3.64·threshold`. Its value is the one the search computed;
+   its derivative (a custom JVP) is that of recomputing it from the sample, through the soft
+   weights of the weighted DLTs, and finite. A call that takes no derivative does not recompute.
 
 Bad input never raises inside `jit`: NaN/Inf matches are treated as invalid (dropped, with zero
 gradient); fewer than 4 valid matches, all samples degenerate (identical or collinear matches),
@@ -68,6 +74,7 @@ from jax import Array
 from jaxtyping import ArrayLike, Bool, Float, Int, Shaped
 
 from ._checks import as_points, check_trailing, compute_dtype
+from ._xla import before_reduction
 from .dlt import homography_from_points
 from .synthesis import quad_to_quad, transform_points
 from .warp import template_corners
@@ -79,6 +86,11 @@ __all__ = ["RansacResult", "ransac_homography"]
 _SIGMA_QUANTILE = 3.64
 _X_K = _SIGMA_QUANTILE**2 / 2
 _SIGMA_MAX_PER_THRESHOLD = 1.0
+# Preemptive scoring: with more than twice this many matches, each batch's samples are first
+# scored on this many matches drawn at random (once per call), and only the best
+# `_PREEMPTIVE_KEEP` of them on all the matches.
+_PREEMPTIVE_MATCHES = 128
+_PREEMPTIVE_KEEP = 8
 
 
 class RansacResult(eqx.Module):
@@ -157,9 +169,22 @@ def _magsac(x: Array) -> tuple[Array, Array]:
 
 
 def _normalised_residuals(h: Array, src: Array, dst: Array, scale: float) -> Array:
-    """`|H·src - dst|² / (2σ_max²)` for homographies `(..., 3, 3)` and matches `(N, 2)`."""
-    d = transform_points(h, src) - dst
-    return jnp.sum(d * d, axis=-1) * scale
+    """`|H·src - dst|² / (2σ_max²)`, `(..., N)`, for homographies `(..., 3, 3)` and matches
+    `(N, 2)`; `inf` for a match whose image is at or near the line at infinity.
+
+    One matrix product `H·[src; 1]` over the matches laid out `(2, N)`: for a batch of
+    homographies XLA:CPU runs this several times faster than `transform_points`' per-coordinate
+    form.
+    """
+    q = jnp.einsum("...ij,jn->...in", h[..., :, :2], src.T) + h[..., :, 2:]  # (..., 3, N)
+    u, v, w = q[..., 0, :], q[..., 1, :], q[..., 2, :]
+    # |1/w| and |(u, v)/w| below max^(1/4): the residual and its derivatives stay finite
+    # (also False for NaN)
+    big = float(jnp.finfo(q.dtype).max) ** 0.25
+    imaged = jnp.abs(w) * big > jnp.maximum(jnp.abs(u) + jnp.abs(v), 1.0)
+    reciprocal = 1.0 / jnp.where(imaged, w, 1.0)  # double where: no inf in the gradient
+    du, dv = u * reciprocal - dst[:, 0], v * reciprocal - dst[:, 1]
+    return jnp.where(imaged, (du * du + dv * dv) * scale, jnp.inf)
 
 
 def _oriented(s: Array, d: Array) -> Array:
@@ -190,9 +215,32 @@ def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float, iterat
 def _evaluate(h: Array, src: Array, dst: Array, valid: Array, scale: float, threshold: float):
     """Score, inlier mask and inlier count of homographies `(..., 3, 3)`."""
     x = _normalised_residuals(h, src, dst, scale)
-    score = jnp.sum(jnp.where(valid, _magsac(x)[1], 0.0), axis=-1)
+    # before_reduction: the score's elementwise work stays one loop (see `_xla`)
+    score = jnp.sum(before_reduction(jnp.where(valid, _magsac(x)[1], 0.0)), axis=-1)
     inliers = valid & (x < threshold**2 * scale)
     return score, inliers, jnp.sum(inliers, axis=-1, dtype=jnp.int32)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7))
+def _model_of_sample(h, weights, sample, src, dst, valid, scale, iterations):
+    """`(h, weights)`, the search's σ-consensus++ result for `sample`, passed through: its value.
+
+    Its derivative is that of recomputing it, `_refine(quad_to_quad(src[sample], dst[sample]),
+    ...)`, w.r.t. `src` and `dst`: the estimate is a smooth function of the matches once the
+    sample is chosen. Only a derivative pays for the recomputation; a plain call does not.
+    """
+    return h, weights
+
+
+@_model_of_sample.defjvp
+def _model_of_sample_jvp(scale, iterations, primals, tangents):
+    h, weights, sample, src, dst, valid = primals
+    d_src, d_dst = tangents[3], tangents[4]
+
+    def model(s, d):
+        return _refine(quad_to_quad(s[sample], d[sample]), s, d, valid, scale, iterations)
+
+    return (h, weights), jax.jvp(model, (src, dst), (d_src, d_dst))[1]
 
 
 @functools.partial(
@@ -208,55 +256,85 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     src = jnp.where(valid[:, None], src, 0.0)
     dst = jnp.where(valid[:, None], dst, 0.0)
     num_valid = jnp.sum(valid).astype(jnp.int32)
-    order = jnp.argsort(~valid, stable=True).astype(jnp.int32)  # valid matches first
+    # the valid matches' indices first (the rest 0, never drawn): each scattered to its rank
+    # among them, cheaper than a sort
+    n = valid.shape[0]
+    rank = jnp.where(valid, jnp.cumsum(valid, dtype=jnp.int32) - 1, n)
+    order = jnp.zeros(n, jnp.int32).at[rank].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
     # the search chooses a sample; it carries no gradient (only the final estimate does)
     s_search, d_search = jax.lax.stop_gradient(src), jax.lax.stop_gradient(dst)
     log_failure = math.log1p(-confidence)
 
     def local_optimisation(h):
-        h_lo, _ = _refine(h, s_search, d_search, valid, scale, refine_iterations)
+        h_lo, w_lo = _refine(h, s_search, d_search, valid, scale, refine_iterations)
         score, _, count = _evaluate(h_lo, s_search, d_search, valid, scale, threshold)
-        return score, count
+        return h_lo, w_lo, score, count
+
+    def no_optimisation(h):
+        return h, jnp.zeros_like(src[:, 0]), jnp.asarray(-jnp.inf, src.dtype), jnp.int32(0)
+
+    def draw(key, shape):  # uniformly among the valid matches
+        u = jax.random.uniform(key, shape, src.dtype)
+        return order[jnp.minimum((u * num_valid).astype(jnp.int32),
+                                 jnp.maximum(num_valid - 1, 0))]
+
+    def scores(h, usable):
+        return jnp.where(usable, _evaluate(h, s_search, d_search, valid, scale, threshold)[0],
+                         -jnp.inf)
+
+    preemptive = src.shape[0] > 2 * _PREEMPTIVE_MATCHES and batch_size > _PREEMPTIVE_KEEP
+    if preemptive:
+        # a key of its own: the batches fold in the counts drawn before them, below max_hypotheses
+        probe = draw(jax.random.fold_in(key, max_hypotheses), (_PREEMPTIVE_MATCHES,))
+        s_probe, d_probe, valid_probe = s_search[probe], d_search[probe], valid[probe]
 
     def body(state):
-        drawn, needed, best_score, best_sample, best_raw = state
-        u = jax.random.uniform(jax.random.fold_in(key, drawn), (batch_size, 4), src.dtype)
-        picked = jnp.minimum((u * num_valid).astype(jnp.int32), jnp.maximum(num_valid - 1, 0))
-        sample = order[picked]  # (batch, 4)
+        drawn, needed, best_score, best_sample, best_raw, best_h, best_weights = state
+        sample = draw(jax.random.fold_in(key, drawn), (batch_size, 4))
         s4, d4 = s_search[sample], d_search[sample]
         h = quad_to_quad(s4, d4)
         usable = _oriented(s4, d4) & jnp.any(h != 0, axis=(-2, -1))
-        score = _evaluate(h, s_search, d_search, valid, scale, threshold)[0]
-        score = jnp.where(usable, score, -jnp.inf)
+        if preemptive:
+            probed = _evaluate(h, s_probe, d_probe, valid_probe, scale, threshold)[0]
+            kept = jax.lax.top_k(jnp.where(usable, probed, -jnp.inf), _PREEMPTIVE_KEEP)[1]
+            sample, h = sample[kept], h[kept]
+            score = scores(h, usable[kept])
+        else:
+            score = scores(h, usable)
         b = jnp.argmax(score)
         # LO-RANSAC: optimise only a sample that beats the best sample so far
         new_raw = score[b] > best_raw
-        lo_score, lo_count = jax.lax.cond(
-            new_raw, local_optimisation,
-            lambda _: (jnp.asarray(-jnp.inf, src.dtype), jnp.int32(0)), h[b])
+        h_lo, w_lo, lo_score, lo_count = jax.lax.cond(
+            new_raw, local_optimisation, no_optimisation, h[b])
         better = new_raw & (lo_score > best_score)
         best_score = jnp.where(better, lo_score, best_score)
         best_sample = jnp.where(better, sample[b], best_sample)
+        best_h = jnp.where(better, h_lo, best_h)
+        best_weights = jnp.where(better, w_lo, best_weights)
         # the adaptive bound from the best model's inlier ratio ε: log(1-conf) / log(1-ε⁴)
         ratio = lo_count / jnp.maximum(num_valid, 1)
         p = jnp.clip(ratio.astype(src.dtype) ** 4, jnp.finfo(src.dtype).tiny, 1.0 - 1e-7)
         bound = jnp.ceil(log_failure / jnp.log1p(-p))
         needed = jnp.where(better, jnp.minimum(bound, max_hypotheses).astype(jnp.int32), needed)
         best_raw = jnp.maximum(best_raw, score[b])
-        return drawn + batch_size, needed, best_score, best_sample, best_raw
+        return (drawn + batch_size, needed, best_score, best_sample, best_raw, best_h,
+                best_weights)
 
     def cond(state):
         drawn, needed = state[0], state[1]
         return (num_valid >= 4) & (drawn < needed)
 
     init = (jnp.int32(0), jnp.int32(max_hypotheses), jnp.asarray(-jnp.inf, src.dtype),
-            jnp.zeros(4, jnp.int32), jnp.asarray(-jnp.inf, src.dtype))
-    drawn, _, best_score, best_sample, _ = jax.lax.while_loop(cond, body, init)
+            jnp.zeros(4, jnp.int32), jnp.asarray(-jnp.inf, src.dtype),
+            jnp.zeros((3, 3), src.dtype), jnp.zeros_like(src[:, 0]))
+    drawn, _, best_score, best_sample, _, best_h, best_weights = jax.lax.while_loop(
+        cond, body, init)
     found = best_score > -jnp.inf
 
-    # the final, differentiable estimate: the same σ-consensus++ from the chosen sample
-    h0 = quad_to_quad(src[best_sample], dst[best_sample])
-    h, weights = _refine(h0, src, dst, valid, scale, refine_iterations)
+    # the final, differentiable estimate: the search's model of the chosen sample, whose
+    # derivative is that of the same σ-consensus++ recomputed from the sample
+    h, weights = _model_of_sample(best_h, best_weights, best_sample, src, dst, valid, scale,
+                                  refine_iterations)
     score, inliers, count = _evaluate(h, src, dst, valid, scale, threshold)
     success = (found & (count >= min_inliers) & jnp.all(jnp.isfinite(h))
                & jnp.any(h != 0))
@@ -302,8 +380,8 @@ def ransac_homography(
     """The homography that most matches `src[i] -> dst[i]` agree with, robust to outliers.
 
     MAGSAC++-scored RANSAC over closed-form 4-point hypotheses, with oriented-constraint sample
-    rejection, σ-consensus++ local optimisation by weighted DLT and the adaptive stopping rule (the
-    module notes give every element). One pair of images; `jax.vmap` over `(src, dst, key, valid)`
+    rejection, preemptive scoring of many matches, σ-consensus++ local optimisation by weighted
+    DLT and the adaptive stopping rule (the module notes give every element). One pair of images; `jax.vmap` over `(src, dst, key, valid)`
     for batches, with pairs of different match counts padded to one `N` and masked by `valid`, so
     one compiled program serves them all. The final estimate is differentiable w.r.t. `src` and
     `dst` (the choice of the minimal sample is piecewise constant; the weighted DLTs after it are

@@ -138,6 +138,45 @@ def test_vmap_over_padded_batch_equals_loop():
     assert np.all(batched.success)
 
 
+def test_many_matches_scored_preemptively_padded_and_batched():
+    # more than 256 matches: each batch's samples are first scored on a random subset
+    n, counts = 600, (600, 450, 300)
+    srcs, dsts, valids, truths = [], [], [], []
+    for seed, count in enumerate(counts):
+        s, d, is_inlier = _matches(20 + seed, 0.6, 0.5, n=n)
+        v = np.arange(n) < count
+        # padding far off: a probe drawn among it would score every sample 0 there
+        srcs.append(np.where(v[:, None], s, 1e4))
+        dsts.append(np.where(v[:, None], d, -1e4))
+        valids.append(v)
+        truths.append(is_inlier & v)
+    keys = jax.random.split(KEY, len(counts))
+    batched = jax.jit(jax.vmap(lambda s, d, k, v: pj.ransac_homography(s, d, k, valid=v)))(
+        np.stack(srcs), np.stack(dsts), keys, np.stack(valids))
+    for i in range(len(counts)):
+        one = pj.ransac_homography(srcs[i], dsts[i], keys[i], valid=valids[i])
+        assert bool(one.success) and _corner_error(one.homography) < 0.5
+        inliers = np.asarray(one.inliers)
+        assert not inliers[~valids[i]].any()
+        assert inliers[truths[i]].mean() > 0.95 and inliers[~truths[i]].mean() < 0.05
+        np.testing.assert_allclose(batched.homography[i], one.homography, rtol=1e-9, atol=1e-12)
+
+
+def test_a_match_imaged_at_infinity_is_no_inlier_and_has_finite_gradient():
+    # H sends the line x = 100 to infinity; the undivided image of (100, 7) is (100, 7)
+    h = jnp.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-0.01, 0.0, 1.0]])
+    src = jnp.array([[100.0, 7.0], [50.0, 7.0]])
+    dst = jnp.array([[100.0, 7.0], [100.0, 14.0]])
+    x = ransac._normalised_residuals(h, src, dst, 1.0)
+    assert np.isinf(x[0]) and np.isclose(float(x[1]), 0.0)
+    def score(s, d):
+        return jnp.sum(ransac._magsac(ransac._normalised_residuals(h, s, d, 1.0))[1])
+
+    g = jax.grad(score, argnums=(0, 1))(src, dst)
+    assert all(np.all(np.isfinite(gi)) for gi in g)
+    assert np.all(np.asarray(g[0][0]) == 0)
+
+
 def test_jit_does_not_recompile_for_other_valid_counts():
     srcs, dsts, keys, valids = _padded_batch()
     traces = []
@@ -166,6 +205,21 @@ def test_gradient_matches_finite_differences():
     g = jax.grad(f, argnums=(0, 1))(src, dst)
     assert all(np.all(np.isfinite(x)) for x in g)
     assert np.any(np.asarray(g[1]) != 0)
+
+
+def test_value_and_derivative_agree_with_many_matches():
+    # the value is the search's model; the derivative recomputes it from the chosen sample
+    src, dst, _ = _matches(6, 0.4, 0.5, n=300)
+    probe = np.random.default_rng(1).normal(size=(3, 3))
+
+    def f(d):
+        return jnp.sum(pj.ransac_homography(src, d, KEY).homography * probe)
+
+    value, tangent = jax.jvp(f, (dst,), (np.ones_like(dst),))
+    np.testing.assert_allclose(value, f(dst), rtol=1e-12)
+    eps = 1e-6
+    finite_difference = (f(dst + eps) - f(dst - eps)) / (2 * eps)
+    np.testing.assert_allclose(tangent, finite_difference, rtol=1e-5, atol=1e-7)
 
 
 def test_gradient_is_finite_at_exact_matches():
