@@ -381,11 +381,12 @@ def ransac_homography(
 
     MAGSAC++-scored RANSAC over closed-form 4-point hypotheses, with oriented-constraint sample
     rejection, preemptive scoring of many matches, σ-consensus++ local optimisation by weighted
-    DLT and the adaptive stopping rule (the module notes give every element). One pair of images; `jax.vmap` over `(src, dst, key, valid)`
-    for batches, with pairs of different match counts padded to one `N` and masked by `valid`, so
-    one compiled program serves them all. The final estimate is differentiable w.r.t. `src` and
-    `dst` (the choice of the minimal sample is piecewise constant; the weighted DLTs after it are
-    smooth), with finite gradients, zero at invalid matches.
+    DLT and the adaptive stopping rule (the module notes give every element). One pair of
+    images; `jax.vmap` over `(src, dst, key, valid)` for batches, with pairs of different match
+    counts padded to one `N` and masked by `valid`, so one compiled program serves them all.
+    The final estimate is differentiable w.r.t. `src` and `dst` (the choice of the minimal
+    sample is piecewise constant; the weighted DLTs after it are smooth), with finite
+    gradients, zero at invalid matches.
 
     To refine photometrically: `refine_corners(template, image, result.corners(template.shape[:2]))`
     with `src` in template pixels and `dst` in image pixels (`result.corners(shape)` is

@@ -88,7 +88,8 @@ class RefineResult(eqx.Module):
     - `success`: the finest level's solve converged, the result is finite, not worse than the
       start, and at least `min_coverage` of the template lies inside the image. False means
       `corners` are exactly the initial corners.
-    - `num_steps`: solver steps per level, coarsest first: `(levels,)`.
+    - `num_steps`: solver steps per level, coarsest first: `(levels,)` (with `wide_basin`,
+      those of the path kept).
     - `level_success`: whether each of those solves reported success, same shape.
     - `coverage`: the fraction of the (masked) template inside the image at `corners`.
     """
@@ -198,6 +199,7 @@ class _Options(eqx.Module):
     min_coverage: float = eqx.field(static=True)
     prefilter: bool | np.bool_ = eqx.field(static=True)
     polish: bool | np.bool_ = eqx.field(static=True)
+    wide_basin: bool | np.bool_ = eqx.field(static=True)
 
 
 def _level_grid(height: int, width: int, level: int, dtype) -> Array:
@@ -230,22 +232,29 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     usable = jnp.all(jnp.isfinite(template), axis=-1) & jnp.isfinite(mask)
     template = jnp.where(usable[..., None], template, 0.0)
     mask = jnp.where(usable, mask, 0.0)
+    # `wide_basin`: a second path from the start, through one level coarser (when the template
+    # allows it); the better of the two, by the loss per covered pixel, goes on. Far starts
+    # that the coarsest level alone takes to a wrong minimum are found that way.
+    extra = (options.wide_basin and options.levels >= 2
+             and min(height, width) / 2 ** options.levels >= MIN_LEVEL_SIZE)
+    built = options.levels + extra
+
     # The coarser levels: with `prefilter`, as ECC's gaussFiltSize, of the images lightly blurred,
     # which smooths the kinks that the bilinear interpolant of a noisy image puts into the loss.
     def coarser(x):
-        return (prefiltered_levels(x, options.levels) if options.prefilter
-                else gaussian_pyramid(x, options.levels)[1:])
+        return (prefiltered_levels(x, built) if options.prefilter
+                else gaussian_pyramid(x, built)[1:])
 
     templates, images = [template] + coarser(template), [image] + coarser(image)
     masks = [mask]
-    for _ in range(options.levels - 1):
+    for _ in range(built - 1):
         masks.append(pyr_down(masks[-1]))
     # A coarse template level is blurred with its border reflected, the image level with the
     # image's real neighbours: the two differ in the outer pixels of the template, which would
     # bias the optimum. Those pixels get no weight.
     masks = masks[:1] + [m * jnp.asarray(_border_weight(m.shape), m.dtype) for m in masks[1:]]
     stages = [(level, templates[level], images[level], masks[level], None)
-              for level in reversed(range(options.levels))]
+              for level in reversed(range(built))]
     if options.prefilter and not options.polish:
         # The finest level never sees the image blurred before the warp: that blur does not
         # commute with a warp other than a translation, and the optimum would sit 0.05-0.6 px off
@@ -254,9 +263,9 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         stages[-1] = (0, blur(template), image, mask, (height, width))
     adjoint = _PerItemImplicitAdjoint(linear_solver=lx.SVD())
 
-    y = corners
-    num_steps, level_success = [], []
-    for k, (level, t, img, m, blur_grid) in enumerate(stages):
+    def problem(stage):
+        """The residual and data of one level's solve."""
+        level, t, img, m, blur_grid = stage
         residual = LevelResidual(level, height, width, options.loss, blur_grid)
         data = level_data(
             template=t.reshape(-1, channels),
@@ -264,19 +273,66 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
             grid=_level_grid(t.shape[0], t.shape[1], level, dtype),
             image=img,
         )
-        level_solver = (solver if k == len(stages) - 1 or coarse_solver is None
-                        else coarse_solver)
+        return residual, data
+
+    def solve(residual, data, y, level_solver):
+        """One level's solve from level-0 corners `y`: the new corners (level 0), its step
+        count and success."""
         # the residual's own normal equations, for the solver that steps from them
         solver_options = ({"normal_equations": residual.normal_equations}
                           if isinstance(level_solver, NormalEquationsLevenbergMarquardt) else None)
-        sol = optx.least_squares(residual, level_solver, to_level(y, level), args=data,
+        sol = optx.least_squares(residual, level_solver, to_level(y, residual.level), args=data,
                                  options=solver_options, max_steps=options.max_steps,
                                  throw=False, adjoint=adjoint)
         finite = jnp.all(jnp.isfinite(sol.value))
         # double where: a non-finite iterate never reaches the next level (nor its gradient)
-        y = jnp.where(finite, from_level(jnp.where(finite, sol.value, 0.0), level), y)
-        num_steps.append(sol.stats["num_steps"])
-        level_success.append((sol.result == optx.RESULTS.successful) & finite)
+        y = jnp.where(finite, from_level(jnp.where(finite, sol.value, 0.0), residual.level), y)
+        return y, sol.stats["num_steps"], (sol.result == optx.RESULTS.successful) & finite
+
+    y = corners
+    num_steps, level_success = [], []
+    if extra:
+        through = solve(*problem(stages[0]), corners,
+                        solver if coarse_solver is None else coarse_solver)
+        stages = stages[1:]
+        # both paths go through the coarsest level and, when it is not the last, the next one,
+        # where the better is chosen: there the template has 4x the pixels to tell them apart
+        choose_at = min(1, len(stages) - 2) if len(stages) >= 2 else 0
+        paths = jnp.stack([corners, through[0]])
+        path_ok = jnp.stack([jnp.bool_(True), through[2]])
+    for k, stage in enumerate(stages):
+        level_solver = (solver if k == len(stages) - 1 or coarse_solver is None
+                        else coarse_solver)
+        residual, data = problem(stage)
+        if extra and k < choose_at:
+            # both paths' solves of this level at once: one solve to compile
+            paths, steps_two, ok_two = jax.vmap(solve, in_axes=(None, None, 0, None))(
+                residual, data, paths, level_solver)
+            path_ok = path_ok & ok_two
+            y, steps, ok = paths[0], steps_two[0], ok_two[0]
+        elif extra and k == choose_at:
+            def both(paths, path_ok, residual=residual, data=data, level_solver=level_solver):
+                paths, steps_two, ok_two = jax.vmap(solve, in_axes=(None, None, 0, None))(
+                    residual, data, paths, level_solver)
+                fits, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
+                    to_level(paths, residual.level), data)
+                fits = fits / jnp.maximum(coverages, 1e-12)  # loss per covered template weight
+                take = (path_ok[1] & ok_two[1] & (coverages[1] >= options.min_coverage)
+                        & jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]))
+                pick = take.astype(jnp.int32)
+                return paths[pick], steps_two[pick], ok_two[pick]
+
+            def direct(paths, path_ok, residual=residual, data=data, level_solver=level_solver):
+                return solve(residual, data, paths[0], level_solver)
+
+            # paths that met (within a pixel of the level before) are one: solved once, so
+            # a start near its optimum pays little for the second path
+            met = jnp.max(jnp.abs(paths[1] - paths[0])) < 2.0 ** stages[max(k - 1, 0)][0]
+            y, steps, ok = jax.lax.cond(met, direct, both, paths, path_ok)
+        else:
+            y, steps, ok = solve(residual, data, y, level_solver)
+        num_steps.append(steps)
+        level_success.append(ok)
 
     # residual and data of the last solve (the finest level) are the last ones built; both
     # corner sets in one warp
@@ -332,6 +388,7 @@ def refine_corners(
     min_coverage: float | Real[ArrayLike, ""] = 0.25,
     prefilter: bool | np.bool_ = True,
     polish: bool | np.bool_ = False,
+    wide_basin: bool | np.bool_ = True,
 ) -> RefineResult:
     """Refine where a template's corners lie in an image, against a photometric loss.
 
@@ -382,6 +439,14 @@ def refine_corners(
       interpolation averages it (a template cut at an integer position from a noisy image ends
       several times further off than with the blur). The default is the one that is right on noisy,
       compressed photographs, and as exact on clean ones.
+    - `wide_basin`: a second path from the start, through one level coarser than `levels`
+      (when the template keeps a side of `MIN_LEVEL_SIZE` there). Both paths are solved through
+      the coarsest level and the next one (only the coarsest when that next one is the finest),
+      and the one that fits better there goes on: the lower loss per covered template pixel,
+      with at least `min_coverage` inside the image. A start 16 px off a 128-px template is
+      1 px off at the extra level: starts that the coarsest level alone takes to a wrong
+      minimum are found this way, for three more solves on the three smallest levels. `False`
+      solves each level once. Ignored with `levels=1`.
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
@@ -463,5 +528,6 @@ def refine_corners(
                          "your own `solver` when constructing it")
     options = _Options(dtype, levels, loss, max_steps,
                        check_real(min_coverage, "min_coverage", low=0, high=1),
-                       check_bool(prefilter, "prefilter"), check_bool(polish, "polish"))
+                       check_bool(prefilter, "prefilter"), check_bool(polish, "polish"),
+                       check_bool(wide_basin, "wide_basin"))
     return _refine_jit(t, img, c, m, solver, coarse_solver, options)

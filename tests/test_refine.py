@@ -173,6 +173,26 @@ def test_defaults_find_a_perspective_template_under_gain_and_jpeg():
     assert corner_error(r.corners, quad) < 0.1
 
 
+def test_wide_basin_finds_far_starts():
+    # 128-px perspective template of camera(); starts 24 px off per coordinate (σ): the coarsest
+    # level alone takes some of them to wrong minima, the extra coarser level does not
+    from persp_jax import rectify
+
+    image = skimage.data.camera().astype(np.float32) / 255.0
+    square = np.array([[0, 0], [127, 0], [127, 127], [0, 127]], np.float32)
+    quad = square + np.float32([200, 150]) + np.float32([[6, -5], [-4, 7], [5, 3], [-7, -6]])
+    template = np.asarray(rectify(image, quad, (128, 128)))
+    starts = (quad + np.random.default_rng(0).normal(0, 24, (12, 4, 2))).astype(np.float32)
+
+    def found(**options):
+        corners = jax.vmap(lambda c: refine_corners(template, image, c, **options).corners)(starts)
+        return np.array([corner_error(c, quad) < 0.01 for c in corners])
+
+    wide, narrow = found(), found(wide_basin=False)
+    assert wide.sum() >= 11 and wide.sum() > narrow.sum()
+    assert np.all(wide[narrow])
+
+
 def coffee_views():
     """A 128-px template of coffee() and a second view of it (rotated 3°, shifted, brightness
     x0.75 + 15) on which a plain SSD refinement from the template's own position fails (its
