@@ -27,7 +27,8 @@ starts from the identity, so it is given the image rectified by the initial corn
 residual homography is composed back.
 
 Run: python bench/refine.py [--trials 100] [--kornia-trials 3] [--protocol] [--quick]
-(`--quick`: 20 trials, 128 px, σ = 2, 8, 16, the perspective protocol only)
+(`--quick`: 20 trials, 128 px, σ = 2, 8, 16, the perspective protocol only; `--basin-cost`:
+only the time `wide_basin` adds near the optimum, with and without it on the same trials)
 """
 
 from __future__ import annotations
@@ -338,6 +339,33 @@ def bench_kornia(images, rng, trials, size=256, sigma=4.0):
     print(f"kornia / ours time ratio (median): {np.median(ratios):.0f}x")
 
 
+def bench_basin_cost(rng, kinds=("clean", "noise", "photo"), sigmas=(2.0, 4.0), trials=20,
+                     repeats=3):
+    """The time `wide_basin` adds near the optimum: per kind and σ, the median time per solve
+    with `wide_basin=False` and with the default, alternating on the same trials (both compiled
+    first for every photograph's shape)."""
+    images = protocol_photographs()
+    configs = [{"wide_basin": False}, {}]
+    for image in images:
+        warm = ProtocolTrial(rng, [image], 128, 1.0, "clean")
+        for options in configs:
+            run_ours(warm, options)
+    print("\n## The cost of `wide_basin` near the optimum (128 px; median ms per solve, "
+          f"{trials} trials x {repeats} repeats)")
+    print("| data | σ | wide_basin=False | default | ratio |")
+    print("|---|---|---|---|---|")
+    for kind in kinds:
+        for sigma in sigmas:
+            cases = [ProtocolTrial(rng, images, 128, sigma, kind) for _ in range(trials)]
+            times = [[], []]
+            for trial in cases:
+                for _ in range(repeats):
+                    for k, options in enumerate(configs):
+                        times[k].append(run_ours(trial, options)[1])
+            off, on = (1e3 * float(np.median(t)) for t in times)
+            print(f"| {kind} | {sigma:g} | {off:.2f} | {on:.2f} | {on / off:.3f} |", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=100)
@@ -354,6 +382,8 @@ def main():
                         default=list(PROTOCOL_SIGMAS))
     parser.add_argument("--quick", action="store_true",
                         help="the perspective protocol only, 20 trials, σ = 2, 8, 16")
+    parser.add_argument("--basin-cost", action="store_true",
+                        help="only the time wide_basin adds at σ = 2, 4")
     args = parser.parse_args()
     if args.quick:
         args.trials, args.protocol_sigmas = 20, [2.0, 8.0, 16.0]
@@ -361,6 +391,9 @@ def main():
     images = photographs()
     print(f"# bench/refine.py — jax {jax.__version__} ({jax.default_backend()}), "
           f"OpenCV {cv2.__version__}, float32")
+    if args.basin_cost:
+        bench_basin_cost(rng)
+        return
     if args.protocol or args.quick:
         bench_protocol(args, rng)
     if args.quick:
