@@ -289,6 +289,9 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         y = jnp.where(finite, from_level(jnp.where(finite, sol.value, 0.0), residual.level), y)
         return y, sol.stats["num_steps"], (sol.result == optx.RESULTS.successful) & finite
 
+    # both `wide_basin` paths' solves of a level at once: one solve to compile
+    solve_paths = jax.vmap(solve, in_axes=(None, None, 0, None))
+
     y = corners
     num_steps, level_success = [], []
     if extra:
@@ -297,7 +300,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         stages = stages[1:]
         # both paths go through the coarsest level and, when it is not the last, the next one,
         # where the better is chosen: there the template has 4x the pixels to tell them apart
-        choose_at = min(1, len(stages) - 2) if len(stages) >= 2 else 0
+        choose_at = min(1, len(stages) - 2)  # `extra` needs levels >= 2
         paths = jnp.stack([corners, through[0]])
         path_ok = jnp.stack([jnp.bool_(True), through[2]])
     for k, stage in enumerate(stages):
@@ -305,15 +308,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                         else coarse_solver)
         residual, data = problem(stage)
         if extra and k < choose_at:
-            # both paths' solves of this level at once: one solve to compile
-            paths, steps_two, ok_two = jax.vmap(solve, in_axes=(None, None, 0, None))(
-                residual, data, paths, level_solver)
+            paths, steps_two, ok_two = solve_paths(residual, data, paths, level_solver)
             path_ok = path_ok & ok_two
             y, steps, ok = paths[0], steps_two[0], ok_two[0]
         elif extra and k == choose_at:
             def both(paths, path_ok, residual=residual, data=data, level_solver=level_solver):
-                paths, steps_two, ok_two = jax.vmap(solve, in_axes=(None, None, 0, None))(
-                    residual, data, paths, level_solver)
+                paths, steps_two, ok_two = solve_paths(residual, data, paths, level_solver)
                 fits, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
                     to_level(paths, residual.level), data)
                 fits = fits / jnp.maximum(coverages, 1e-12)  # loss per covered template weight

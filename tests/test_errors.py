@@ -234,7 +234,7 @@ def test_template_corners_dtype(bad):
     ("min_coverage", 1.5), ("min_coverage", -0.1), ("min_coverage", math.nan),
     ("min_coverage", None), ("robust_scale", 0.0), ("robust_scale", "big"),
     ("robust_scale", np.ones(2)),
-    ("prefilter", "yes"), ("prefilter", None), ("polish", 1),
+    ("prefilter", "yes"), ("prefilter", None), ("polish", 1), ("wide_basin", "yes"),
     ("solver", "lm"), ("solver", object()), ("solver", optx.LevenbergMarquardt),
     ("loss", "l1"), ("robust", "cauchy"),
 ])
