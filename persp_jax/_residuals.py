@@ -64,7 +64,7 @@ from ._xla import before_reduction, materialised
 from .losses import AbstractLoss, PixelLoss, template_statistics
 from .pyramid import blur_axes, from_level, to_level
 from .sampling import MODES, PADDINGS, Mode, Padding, sample, sample_with_gradient
-from .synthesis import quad_to_quad, template_corners, transform_points
+from .synthesis import rectangle_to_quad, template_corners, transform_points
 
 # Width, in level pixels, of the ramp over which a sample's weight falls from 1 to 0 as it
 # approaches the border of the image (the line through the outermost pixel centres).
@@ -156,7 +156,7 @@ class LevelResidual(eqx.Module):
     def homography(self, y: Array) -> Array:
         """The `3 × 3` homography from the level-0 template frame to level-0 image pixels."""
         corners = from_level(y, self.level)
-        return quad_to_quad(template_corners((self.height, self.width), corners.dtype), corners)
+        return rectangle_to_quad((self.height, self.width), corners)
 
     def validity(self, x: Array, y: Array, finite: Array, data: LevelData) -> Array:
         """The samples' validity `(N,)` at the level positions `x`, `y`: 0 outside the image (or
@@ -285,10 +285,14 @@ class LevelResidual(eqx.Module):
         """
         if not isinstance(self.loss, PixelLoss):
             return self._generic_linearisation(y, data)
-        homography = self.homography(y)
+        # the homography and its 8 tangents from one trace of the closed form (`jax.jacfwd`
+        # would trace the primal a second time, and every op is a fixed cost per solver step)
+        basis = jnp.eye(y.size, dtype=y.dtype).reshape(y.size, *y.shape)
+        homography, d_h = jax.vmap(lambda t: jax.jvp(self.homography, (y,), (t,)),
+                                   out_axes=(None, -1))(basis)
         # materialised: XLA:CPU would otherwise fuse the tail of its computation into every
         # element of the (8, N) rows that broadcast it
-        d_h = materialised(jax.jacfwd(self.homography)(y).reshape(3, 3, y.size))
+        d_h = materialised(d_h)  # (3, 3, 8)
         # level pixels per unit of H·g, `2⁻ˡ / w`, as the plain residual divides (by 1 where a
         # point has no image): its x's derivative w.r.t. H₀₂
         (positions, finite), (d_positions, _) = jax.jvp(

@@ -76,6 +76,11 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     (optimistix's Cauchy test). So the iterates are those of `optimistix.LevenbergMarquardt`
     with the same `rtol`, `atol` and `norm` (to rounding: `tests/test_levenberg_marquardt.py`).
 
+    `stop_at_start`: whether the test applies at the first evaluation, as in optimistix. There
+    it compares the residuals with zero (no step has been taken), so a start whose residuals are
+    already under `atol` is returned as it is, however far from the optimum its small residuals
+    still leave it. With False the solve takes at least one step.
+
     The normal equations: from `options["normal_equations"]`, when given, a function
     `(y, args, needed) -> (residuals, JᵀJ, Jᵀr)` of the same residuals as `fn` (the same
     pytree) with `J` their Jacobian w.r.t. the flattened `y`, where `needed(residuals)` (a `()`
@@ -91,6 +96,7 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     atol: float
     norm: Callable[[PyTree], Array] = optx.rms_norm
     search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
+    stop_at_start: bool = eqx.field(default=True, static=True)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
         del fn, args, options, tags
@@ -123,7 +129,8 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
             good = ((actual < search.high_cutoff * predicted) & (predicted < 0)
                     & ~state.first_step)
             residual_diff = jax.tree.map(jnp.subtract, residual, state.residual)
-            terminate = accept & _cauchy_converged(self.rtol, self.atol, self.norm,
+            testable = ~state.first_step if not self.stop_at_start else True
+            terminate = accept & testable & _cauchy_converged(self.rtol, self.atol, self.norm,
                                                    state.y_eval, y_diff, residual, residual_diff)
             return loss, accept, good, terminate
 

@@ -53,7 +53,7 @@ from .pyramid import (
     pyr_down,
     to_level,
 )
-from .synthesis import quad_to_quad, template_corners
+from .synthesis import rectangle_to_quad
 
 __all__ = ["RefineResult", "default_solver", "refine_corners"]
 
@@ -165,7 +165,8 @@ class _PerItemImplicitAdjoint(optx.ImplicitAdjoint):
 
 @functools.lru_cache(maxsize=32)
 def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | None = None,
-                   norm=optx.rms_norm) -> NormalEquationsLevenbergMarquardt:
+                   norm=optx.rms_norm, stop_at_start: bool = False
+                   ) -> NormalEquationsLevenbergMarquardt:
     """The default solver: Levenberg–Marquardt with per-dtype tolerances —
     `NormalEquationsLevenbergMarquardt`, optimistix's `LevenbergMarquardt` iteration stepping
     from the 8×8 normal equations, which the refinement's residual forms itself.
@@ -175,10 +176,12 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | N
     residuals' changes are under the tolerances. The root mean square (the default) asks that
     of the residuals as a whole; optimistix's own default, the maximum over them, waited for
     every pixel of the template (each one moves with its own image gradient), taking a few more
-    steps for no better corners, and much longer on noisy images. At a solve's first
-    evaluation the test compares the residuals with zero, so a start that already fits to an RMS
-    residual under `atol` (a loss under ~1e-6) is kept as it is: on clean images the corners
-    then end within ~0.01 px of the optimum (a smaller `atol` gets closer).
+    steps for no better corners, and much longer on noisy images.
+    `stop_at_start=False` (the default): the solve takes at least one step. At the first
+    evaluation the test compares the residuals with zero, and would keep any start that fits to
+    an RMS residual under `atol` as it is: on a clean image a start that a coarser level left
+    ~0.01 px from the optimum. (The coarser levels' solvers, whose only job is to bring the
+    corners into the next level's basin, keep optimistix's test there.)
     Cached, so that the same arguments give the same object and no recompilation.
     """
     dtype = jnp.dtype(dtype)
@@ -188,6 +191,7 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | N
         rtol=default_rtol if rtol is None else float(rtol),
         atol=default_atol if atol is None else float(atol),
         norm=norm,
+        stop_at_start=bool(stop_at_start),
     )
 
 
@@ -347,7 +351,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     refined = jnp.where(success, y, corners)
     return RefineResult(
         corners=refined,
-        homography=quad_to_quad(template_corners((height, width), refined.dtype), refined),
+        homography=rectangle_to_quad((height, width), refined),
         loss=jnp.where(success, loss, initial_loss),
         initial_loss=initial_loss,
         success=success,
@@ -519,7 +523,8 @@ def refine_corners(
         solver = default_solver(dtype, rtol, atol)
         # the solves before the last only need to bring the corners into the next one's basin
         coarse_solver = default_solver(dtype, solver.rtol * _COARSE_TOLERANCE_FACTOR,
-                                       solver.atol * _COARSE_TOLERANCE_FACTOR, _COARSE_NORM)
+                                       solver.atol * _COARSE_TOLERANCE_FACTOR, _COARSE_NORM,
+                                       stop_at_start=True)
     elif not isinstance(solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
         raise TypeError("`solver` must be an optimistix least-squares solver or minimiser, got "
                         f"{type(solver).__name__}")

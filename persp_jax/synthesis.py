@@ -406,6 +406,23 @@ def template_corners(out_shape: tuple[SupportsIndex, SupportsIndex], dtype=float
     return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], check_dtype(dtype))
 
 
+def rectangle_to_quad(shape: tuple[int, int], quad: Real[ArrayLike, "*batch 4 2"] | Sequence
+                      ) -> Float[Array, "*batch 3 3"]:
+    """`quad_to_quad(template_corners(shape), quad)`: the homography from the pixels of an
+    `(h, w)` template to `quad`, for the refinement, which builds it at every evaluation.
+
+    The template's corners reach the unit square by a scaling, `diag(1/(w-1), 1/(h-1), 1)`, so
+    only `quad`'s closed form is computed (`square_to_quad`: a third of the arithmetic of
+    `quad_to_quad`, whose graph the refinement's every solve would carry). The zero matrix where
+    `quad` is degenerate, or the template a single row or column.
+    """
+    height, width = shape
+    h = square_to_quad(quad)
+    # a single row or column of pixels is a degenerate rectangle: no homography
+    scale = [1.0 / (width - 1), 1.0 / (height - 1), 1.0] if min(height, width) > 1 else [0.0] * 3
+    return h * jnp.asarray(scale, h.dtype)
+
+
 # ---------------------------------------------------------------------------------------------
 # Applying a homography, and the paper's notation
 # ---------------------------------------------------------------------------------------------

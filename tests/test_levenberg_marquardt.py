@@ -145,3 +145,20 @@ def test_refinement_matches_optimistix_levenberg_marquardt():
     np.testing.assert_allclose(ours.corners, theirs.corners, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(ours.num_steps, theirs.num_steps)
     assert bool(ours.success) and float(np.max(np.abs(ours.corners - true))) < 1e-4
+
+
+def test_a_start_under_atol_is_kept_unless_stop_at_start_is_false():
+    # optimistix's first Cauchy test compares the residuals with zero: a start whose residuals
+    # are already under `atol`, yet off the optimum, ends the solve at once
+    optimum = solve(NormalEquationsLevenbergMarquardt(rtol=1e-12, atol=1e-14)).value
+    start = optimum + jnp.asarray([3e-3, -2e-3, 2e-3, 1e-3])
+    fits = dict(rtol=1e-5, atol=0.1)
+    theirs = solve(optx.LevenbergMarquardt(**fits, norm=optx.rms_norm), y0=start)
+    kept = solve(NormalEquationsLevenbergMarquardt(**fits), y0=start)
+    stepped = solve(NormalEquationsLevenbergMarquardt(**fits, stop_at_start=False), y0=start)
+    assert int(theirs.stats["num_steps"]) == int(kept.stats["num_steps"]) == 1
+    np.testing.assert_array_equal(kept.value, start)
+    assert int(stepped.stats["num_steps"]) >= 2
+    assert stepped.result == optx.RESULTS.successful
+    before = float(jnp.max(jnp.abs(start - optimum)))
+    assert float(jnp.max(jnp.abs(stepped.value - optimum))) < 0.5 * before

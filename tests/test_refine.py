@@ -44,13 +44,22 @@ def float32_results():
 def test_converges_float32(float32_results):
     for c0, r in zip(starts(3, 3.0), float32_results, strict=True):
         assert corner_error(c0) > 1.5
-        assert corner_error(r.corners) < 0.02
+        assert corner_error(r.corners) < 1e-3
         assert bool(r.success)
         assert r.corners.dtype == jnp.float32
         assert float(r.loss) <= float(r.initial_loss)
         # 3 levels, the finest one blurred after the warp
         assert r.num_steps.shape == (3,) and np.all(np.asarray(r.num_steps) >= 1)
         assert float(r.coverage) == pytest.approx(1.0)
+
+
+def test_clean_far_starts_end_at_the_optimum():
+    # a coarser level that fits a clean image well leaves the finest one a start whose residuals
+    # are already under `atol`; the finest solve must still step from it, not keep it
+    for c0 in starts(8, 6.0, seed=7):
+        r = refine_corners(TEMPLATE, IMAGE, c0)
+        assert bool(r.success) and int(r.num_steps[-1]) >= 2
+        assert corner_error(r.corners) < 1e-3
 
 
 def test_homography_maps_template_corners(float32_results):

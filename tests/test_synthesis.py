@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 import persp_jax as pj
+from persp_jax import synthesis
 
 UNIT_SQUARE = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
 
@@ -23,6 +24,7 @@ quad_to_square = jax.jit(pj.quad_to_square)
 quad_to_quad = jax.jit(pj.quad_to_quad)
 quad_to_quad_solve = jax.jit(functools.partial(pj.quad_to_quad, method="linear_solve"))
 transform_points = jax.jit(pj.transform_points)
+rectangle_to_quad = jax.jit(synthesis.rectangle_to_quad, static_argnums=0)
 
 # derandomize: the same examples on every run, so that CI does not pass or fail by the draw
 PROPERTY = settings(max_examples=15, deadline=None, derandomize=True)
@@ -374,6 +376,33 @@ class TestTransformations:
 # ---------------------------------------------------------------------------------------------
 # Precision in float64 (float32 against its floor and kornia: test_synthesis_reference.py)
 # ---------------------------------------------------------------------------------------------
+
+
+class TestRectangleToQuad:
+    """`rectangle_to_quad(shape, quad)` is `quad_to_quad(template_corners(shape), quad)`."""
+
+    @pytest.mark.parametrize("dtype", [np.float32, np.float64])
+    @pytest.mark.parametrize("shape", [(64, 64), (96, 128), (33, 200)])
+    def test_equals_quad_to_quad(self, dtype, shape):
+        quads = random_quads(np.random.default_rng(21), 20, size=150.0, offset=40.0).astype(dtype)
+        got = rectangle_to_quad(shape, quads)
+        expected = quad_to_quad(pj.template_corners(shape, dtype), quads)
+        assert got.dtype == dtype and got.shape == (20, 3, 3)
+        rtol = 1e-6 if dtype == np.float32 else 1e-13
+        np.testing.assert_allclose(got, expected, rtol=rtol, atol=rtol * float(
+            jnp.max(jnp.abs(expected))))
+
+    def test_degenerate_quad_or_template_gives_the_zero_matrix(self):
+        collinear = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.0, 5.0]])
+        square = random_quads(np.random.default_rng(22), 1)[0]
+        np.testing.assert_array_equal(rectangle_to_quad((8, 8), collinear), 0.0)
+        np.testing.assert_array_equal(rectangle_to_quad((1, 8), square), 0.0)
+        np.testing.assert_array_equal(quad_to_quad(pj.template_corners((1, 8)), square), 0.0)
+
+    def test_check_grads(self):
+        quad = random_quads(np.random.default_rng(23), 1)[0] / 40.0
+        check_grads(functools.partial(synthesis.rectangle_to_quad, (5, 7)), (quad,), order=2,
+                    modes=("fwd", "rev"))
 
 
 def test_float64_far_from_origin():
