@@ -150,7 +150,9 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                     f"`options['normal_equations']` must return (residuals, JᵀJ, Jᵀr) with JᵀJ "
                     f"of shape ({n}, {n}) and Jᵀr of shape ({n},) for the {n} coordinates of "
                     f"`y`, got shapes {jnp.shape(jtj)} and {jnp.shape(jtr)}")
-        aux = fn(state.y_eval, args)[1]  # its residuals unused: XLA drops them
+        # its residuals unused (XLA drops them); without an aux (the refinement's residual),
+        # not traced at all: a whole residual more to trace and lower at every solve site
+        aux = fn(state.y_eval, args)[1] if jax.tree.leaves(state.aux) else state.aux
         dtype = state.jtr.dtype
         loss, accept, good, terminate = verdict(residual)
         factor = jnp.where(accept, jnp.where(good, search.high_constant, 1.0),

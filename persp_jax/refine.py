@@ -86,8 +86,10 @@ class RefineResult(eqx.Module):
       blurred after the warp) at `corners`; `initial_loss`: at the initial corners. Never
       `loss > initial_loss`.
     - `success`: the finest level's solve converged, the result is finite, not worse than the
-      start, and at least `min_coverage` of the template lies inside the image. False means
-      `corners` are exactly the initial corners.
+      start, at least `min_coverage` of the template lies inside the image, and the refined quad
+      is convex with the start's orientation (a quad that is not convex puts part of the
+      template behind the camera; the other orientation mirrors it). False means `corners` are
+      exactly the initial corners.
     - `num_steps`: solver steps per level, coarsest first: `(levels,)` (with `wide_basin`,
       those of the path kept).
     - `level_success`: whether each of those solves reported success, same shape.
@@ -222,6 +224,24 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
+def _keeps_the_view(quad: Array, start: Array) -> Array:
+    """Whether `quad` `(4, 2)` is convex with the orientation of `start`: `()` bool.
+
+    A homography sends the template's rectangle to a convex quad exactly when the whole template
+    stays on one side of the line it sends to infinity (the four corners' `w` share a sign): a
+    quad that is not convex puts part of the template behind the camera, and the other
+    orientation mirrors it. Neither is a view of the template, whatever its loss.
+    """
+    edges = jnp.roll(quad, -1, axis=0) - quad
+    following = jnp.roll(edges, -1, axis=0)
+    turns = edges[:, 0] * following[:, 1] - edges[:, 1] * following[:, 0]
+    start_edges = jnp.roll(start, -1, axis=0) - start
+    start_following = jnp.roll(start_edges, -1, axis=0)
+    orientation = jnp.sign(jnp.sum(start_edges[:, 0] * start_following[:, 1]
+                                   - start_edges[:, 1] * start_following[:, 0]))
+    return jnp.all(turns * orientation > 0)
+
+
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     # the conversions happen here, compiled, rather than as eager operations in
@@ -322,6 +342,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                     to_level(paths, residual.level), data)
                 fits = fits / jnp.maximum(coverages, 1e-12)  # loss per covered template weight
                 take = (path_ok[1] & ok_two[1] & (coverages[1] >= options.min_coverage)
+                        & _keeps_the_view(paths[1], corners)
                         & jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]))
                 pick = take.astype(jnp.int32)
                 return paths[pick], steps_two[pick], ok_two[pick]
@@ -347,7 +368,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     # its start exactly (a finest solve that did not converge may have wandered to a collapsed
     # quad whose loss is still below the start's)
     success = (level_success[-1] & jnp.isfinite(loss) & (loss <= initial_loss)
-               & (coverages[1] >= options.min_coverage))
+               & (coverages[1] >= options.min_coverage) & _keeps_the_view(y, corners))
     refined = jnp.where(success, y, corners)
     return RefineResult(
         corners=refined,
@@ -456,8 +477,10 @@ def refine_corners(
 
     **Returns:** a `RefineResult`. A failed refinement keeps its start: `success` is False
     exactly when the finest level's solve did not converge (within `max_steps`), or ended
-    non-finite, with a higher loss than the start's, or with the template (mostly) outside the
-    image; then `corners` are the initial ones, exactly (alone and under `jax.vmap`), and
+    non-finite, with a higher loss than the start's, with the template (mostly) outside the
+    image, or at a quad that is not convex with the start's orientation (part of the template
+    behind the camera, or mirrored); then `corners` are the initial ones, exactly (alone and
+    under `jax.vmap`), and
     `loss` is `initial_loss`. An iterate the solver left unconverged is never returned, however
     low its loss (it may be a collapsed quad). Every field is finite for finite inputs, including a
     template wholly outside the image.

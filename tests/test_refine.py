@@ -274,6 +274,28 @@ def test_non_finite_pixels_leave_the_loss(where):
     assert np.all(np.isfinite(np.asarray(g_corners)))
 
 
+def turns(quad):
+    """The cross products of a quad's consecutive edges, `(4,)`: one sign for a convex quad."""
+    quad = np.asarray(quad, np.float64)
+    edges = np.roll(quad, -1, axis=0) - quad
+    following = np.roll(edges, -1, axis=0)
+    return edges[:, 0] * following[:, 1] - edges[:, 1] * following[:, 0]
+
+
+def test_a_success_is_a_convex_quad_with_the_start_orientation():
+    # SSD on a negative of the template: from some starts the solve converges, its loss below
+    # the start's, at a quad that folds part of the template behind the camera (not convex).
+    # That is no view of the template: it must be reported as a failure, the start kept.
+    negative = (0.9 - 0.6 * IMAGE).astype(np.float32)
+    for c0 in starts(8, 3.0, seed=6):  # half of them fold
+        r = refine_corners(TEMPLATE, negative, c0, loss="ssd")
+        if bool(r.success):
+            orientation = np.sign(turns(c0).sum())
+            assert np.all(turns(r.corners) * orientation > 0), np.asarray(r.corners)
+        else:
+            np.testing.assert_array_equal(np.asarray(r.corners), c0)
+
+
 def test_template_outside_image():
     c0 = TRUE + np.float32(1000.0)
     r = refine_corners(TEMPLATE, IMAGE, c0)
