@@ -224,6 +224,14 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
+def _turns(quad: Array) -> Array:
+    """The cross products of a quad's consecutive edges `(4,)`: all of one sign when it is
+    convex, that sign its orientation."""
+    edges = jnp.roll(quad, -1, axis=0) - quad
+    following = jnp.roll(edges, -1, axis=0)
+    return edges[:, 0] * following[:, 1] - edges[:, 1] * following[:, 0]
+
+
 def _keeps_the_view(quad: Array, start: Array) -> Array:
     """Whether `quad` `(4, 2)` is convex with the orientation of `start`: `()` bool.
 
@@ -232,14 +240,7 @@ def _keeps_the_view(quad: Array, start: Array) -> Array:
     quad that is not convex puts part of the template behind the camera, and the other
     orientation mirrors it. Neither is a view of the template, whatever its loss.
     """
-    edges = jnp.roll(quad, -1, axis=0) - quad
-    following = jnp.roll(edges, -1, axis=0)
-    turns = edges[:, 0] * following[:, 1] - edges[:, 1] * following[:, 0]
-    start_edges = jnp.roll(start, -1, axis=0) - start
-    start_following = jnp.roll(start_edges, -1, axis=0)
-    orientation = jnp.sign(jnp.sum(start_edges[:, 0] * start_following[:, 1]
-                                   - start_edges[:, 1] * start_following[:, 0]))
-    return jnp.all(turns * orientation > 0)
+    return jnp.all(_turns(quad) * jnp.sign(jnp.sum(_turns(start))) > 0)
 
 
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
