@@ -53,7 +53,7 @@ from .pyramid import (
     pyr_down,
     to_level,
 )
-from .synthesis import rectangle_to_quad
+from .synthesis import is_convex, rectangle_to_quad
 
 __all__ = ["RefineResult", "default_solver", "refine_corners"]
 
@@ -224,23 +224,18 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
-def _turns(quad: Array) -> Array:
-    """The cross products of a quad's consecutive edges `(4,)`: all of one sign when it is
-    convex, that sign its orientation."""
-    edges = jnp.roll(quad, -1, axis=0) - quad
-    following = jnp.roll(edges, -1, axis=0)
-    return edges[:, 0] * following[:, 1] - edges[:, 1] * following[:, 0]
-
-
 def _keeps_the_view(quad: Array, start: Array) -> Array:
-    """Whether `quad` `(4, 2)` is convex with the orientation of `start`: `()` bool.
+    """Whether `quad` `(4, 2)` is convex (`is_convex`) with the orientation of `start` (the
+    sign of its shoelace area): `()` bool.
 
     A homography sends the template's rectangle to a convex quad exactly when the whole template
     stays on one side of the line it sends to infinity (the four corners' `w` share a sign): a
     quad that is not convex puts part of the template behind the camera, and the other
     orientation mirrors it. Neither is a view of the template, whatever its loss.
     """
-    return jnp.all(_turns(quad) * jnp.sign(jnp.sum(_turns(start))) > 0)
+    def area(q):
+        return jnp.sum(q[:, 0] * jnp.roll(q[:, 1], -1) - q[:, 1] * jnp.roll(q[:, 0], -1))
+    return is_convex(quad) & (area(quad) * area(start) > 0)
 
 
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options

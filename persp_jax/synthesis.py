@@ -415,8 +415,13 @@ def rectangle_to_quad(shape: tuple[int, int], quad: Real[ArrayLike, "*batch 4 2"
     only `quad`'s closed form is computed (`square_to_quad`: a third of the arithmetic of
     `quad_to_quad`, whose graph the refinement's every solve would carry). The zero matrix where
     `quad` is degenerate, or the template a single row or column.
+
+    **Arguments:** `shape`: the template's `(h, w)`; `quad`: `(..., 4, 2)`, where its corners
+    TL, TR, BR, BL land, as in `square_to_quad`.
+
+    **Returns:** `H`, shape `(..., 3, 3)`, template pixels -> `quad`, with `H[2, 2] = 1`.
     """
-    height, width = shape
+    height, width = check_out_shape(shape, "shape")
     h = square_to_quad(quad)
     # a single row or column of pixels is a degenerate rectangle: no homography
     scale = [1.0 / (width - 1), 1.0 / (height - 1), 1.0] if min(height, width) > 1 else [0.0] * 3

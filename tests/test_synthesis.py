@@ -399,6 +399,12 @@ class TestRectangleToQuad:
         np.testing.assert_array_equal(rectangle_to_quad((1, 8), square), 0.0)
         np.testing.assert_array_equal(quad_to_quad(pj.template_corners((1, 8)), square), 0.0)
 
+    def test_bad_input_names_the_argument(self):
+        with pytest.raises(ValueError, match="quad"):
+            synthesis.rectangle_to_quad((8, 8), np.zeros((3, 2)))
+        with pytest.raises(ValueError, match="`shape`"):
+            synthesis.rectangle_to_quad((8, -1), np.zeros((4, 2)))
+
     def test_check_grads(self):
         quad = random_quads(np.random.default_rng(23), 1)[0] / 40.0
         check_grads(functools.partial(synthesis.rectangle_to_quad, (5, 7)), (quad,), order=2,
