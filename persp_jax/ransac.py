@@ -12,7 +12,9 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    matches uniformly (with replacement; repeats make a degenerate sample, rejected below) and its
    homography is the closed-form 4-point synthesis `quad_to_quad` (G. A. Sitkarev, «Синтез матриц
    преобразования перспективы», Syktyvkar State University, Laboratory of Applied Mathematics and
-   Programming; composed as in Heckbert 1989): no linear solve.
+   Programming; composed as in Heckbert 1989): no linear solve. The draws are the words of
+   `key`'s counter-based Threefry-2x32 stream (those `jax.random.uniform(key, shape, float32)`
+   makes), each batch computing its own: sample `k` of the search uses words `4k` to `4k + 3`.
 2. **Sample rejection.** A sample is rejected when `quad_to_quad` finds it degenerate (three of
    its points collinear in either image, including repeated points: the zero matrix) or when it
    fails the *oriented constraint*: the four triangles of its points must have the same
@@ -30,26 +32,30 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    counts 1, one beyond `3.64·threshold` counts 0, and between, a match counts by how plausible
    its error is under every noise level at once. No σ to tune; `threshold` is the scale.
    A match whose image lies at or near the line at infinity of a hypothesis counts 0.
-   *Preemptive scoring* (after Nistér, ICCV 2003): with more than 256 matches, a batch's
-   samples are first scored on 128 valid matches drawn at random once per call, and only the
-   best 8 of each batch are scored on all of them; a sample near the truth stands out on 128
-   matches as clearly as on all, and the scoring costs a fraction.
-4. **Local optimisation: σ-consensus++.** The best hypothesis of a batch, when it beats every
-   sample scored before it (as in LO-RANSAC), is refined by iteratively re-weighted least
-   squares: `refine_iterations` weighted DLTs (`homography_from_points`), each weighted by
-   MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)` (1 at `r = 0`, 0 from `r = 3.64·threshold` on) under
-   the previous estimate. A DLT that degenerates keeps the previous estimate. The refined model is
-   scored like the samples and replaces the best
-   so far when its score is higher.
+   *Preemptive scoring* (after Nistér, ICCV 2003): a batch's samples are first ranked by MSAC's
+   truncated quadratic at the same bound, `Σ max(0, 1 - x / x_k)` (a few operations a match,
+   where MAGSAC++'s loss takes an `erfc` and an `exp`), and only the best 8 of each batch are
+   scored by MAGSAC++. With more than 256 matches the ranking reads only 128 valid matches drawn
+   at random once per call: a sample near the truth stands out on 128 matches as clearly as on
+   all, and the ranking costs a fraction.
+4. **Local optimisation: σ-consensus++.** Iteratively re-weighted least squares: weighted DLTs
+   (`homography_from_points`), each weighted by MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)` (1 at
+   `r = 0`, 0 from `r = 3.64·threshold` on) under the previous estimate; a DLT that degenerates
+   keeps the previous estimate. The best hypothesis of a batch, when it beats every sample scored
+   before it (as in LO-RANSAC), gets one iteration, and the result is scored like the samples and
+   replaces the best model so far when its score is higher; the model chosen at the end gets the
+   other `refine_iterations - 1`. One iteration ranks the candidates, and a search that finds a
+   new best in most of its batches (a vmapped batch of pairs does the work of every branch at
+   every step) pays for one DLT a batch rather than `refine_iterations`.
 5. **Stopping rule.** After each batch the adaptive RANSAC bound is updated from the best model's
    inlier ratio `ε` (matches with `r < threshold` over valid matches): the search stops once
    `log(1 - confidence) / log(1 - ε⁴)` hypotheses have been drawn, or at `max_hypotheses`
    (a multiple of `batch_size`). It is a `lax.while_loop` over batches, so a vmapped batch of
    pairs runs until its slowest pair stops, each pair keeping the result it had when it stopped.
-6. **The final estimate** is the local optimisation of the best sample, a differentiable
-   function of the matches: the choice of the sample is piecewise constant, and everything
-   after it (`quad_to_quad` of its four matches, then the σ-consensus++ iterations) is smooth
-   but for the weights' kink at `r = 3.64·threshold`. Its value is the one the search computed;
+6. **The final estimate** is the local optimisation of the best sample (all `refine_iterations`),
+   a differentiable function of the matches: the choice of the sample is piecewise constant, and
+   everything after it (`quad_to_quad` of its four matches, then the σ-consensus++ iterations) is
+   smooth but for the weights' kink at `r = 3.64·threshold`. Its value is the search's, continued;
    its derivative (a custom JVP) is that of recomputing it from the sample, through the soft
    weights of the weighted DLTs, and finite. A call that takes no derivative does not recompute.
 
@@ -86,11 +92,18 @@ __all__ = ["RansacResult", "ransac_homography"]
 _SIGMA_QUANTILE = 3.64
 _X_K = _SIGMA_QUANTILE**2 / 2
 _SIGMA_MAX_PER_THRESHOLD = 1.0
-# Preemptive scoring: with more than twice this many matches, each batch's samples are first
-# scored on this many matches drawn at random (once per call), and only the best
-# `_PREEMPTIVE_KEEP` of them on all the matches.
+# Preemptive scoring: each batch's samples are first ranked by the truncated count, on this many
+# matches drawn at random (once per call) where there are more than twice as many, and only the
+# best `_PREEMPTIVE_KEEP` of them are scored by MAGSAC++ on all the matches.
 _PREEMPTIVE_MATCHES = 128
 _PREEMPTIVE_KEEP = 8
+# σ-consensus++ iterations given to a candidate during the search, which ranks the candidates and
+# sets the stopping rule's inlier ratio; the chosen one gets the rest of `refine_iterations`
+# after it.
+_SEARCH_ITERATIONS = 1
+# The most hypotheses a search may draw: their 4 words each, and the probe's after them, stay
+# below 2³² (the draws' uint32 counters), and the count in int32.
+_MOST_HYPOTHESES = 2**28
 
 
 class RansacResult(eqx.Module):
@@ -187,6 +200,45 @@ def _normalised_residuals(h: Array, src: Array, dst: Array, scale: float) -> Arr
     return jnp.where(imaged, (du * du + dv * dv) * scale, jnp.inf)
 
 
+# Threefry-2x32's rotations, alternating every 4 rounds (Salmon et al., SC 2011)
+_THREEFRY_ROTATIONS = ((13, 15, 26, 6), (17, 29, 16, 24))
+
+
+def _threefry_2x32(key: Array, x0: Array, x1: Array) -> tuple[Array, Array]:
+    """Threefry-2x32 with 20 rounds of the counters `x0`, `x1` (uint32, one shape) under the key
+    `key` `(2,)` uint32: bit for bit `jax.extend.random.threefry_2x32`.
+
+    Written out because XLA:CPU lowers JAX's own as a rolled loop of five steps (for compile
+    time), about 80 small kernels a call; unrolled, it is one fused elementwise loop, and the
+    search draws a batch of samples with it at every step."""
+    ks = (key[0], key[1], key[0] ^ key[1] ^ jnp.uint32(0x1BD11BDA))
+    x0, x1 = x0 + ks[0], x1 + ks[1]
+    for i in range(5):
+        for r in _THREEFRY_ROTATIONS[i % 2]:
+            x0 = x0 + x1
+            x1 = ((x1 << jnp.uint32(r)) | (x1 >> jnp.uint32(32 - r))) ^ x0
+        x0 = x0 + ks[(i + 1) % 3]
+        x1 = x1 + ks[(i + 2) % 3] + jnp.uint32(i + 1)
+    return x0, x1
+
+
+def _stream_key(key: Array) -> Array:
+    """The Threefry key `(2,)` uint32 of the search's draws: `key`'s own data for a Threefry key
+    (JAX's default), else two words drawn from `key`."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    return data if data.shape == (2,) else jax.random.bits(key, (2,), jnp.uint32)
+
+
+def _uniform(key: Array, count: Array) -> Array:
+    """Uniform float32 in [0, 1), one for each uint32 counter in `count`: word `count` of the
+    counter-based Threefry stream of `key`, as `jax.random.uniform` (with JAX's default
+    `jax_threefry_partitionable`) makes its word `count`: the same bits, so the draws equal
+    `jax.random.uniform(key, (n,), jnp.float32)[count]`, each one computed where it is needed."""
+    b0, b1 = _threefry_2x32(key, jnp.zeros_like(count), count)
+    mantissa = (b0 ^ b1) >> jnp.uint32(9) | jnp.uint32(0x3F800000)  # [1, 2) in float32's bits
+    return jax.lax.bitcast_convert_type(mantissa, jnp.float32) - 1.0
+
+
 def _oriented(s: Array, d: Array) -> Array:
     """Whether the four triangles of 4-point samples `(..., 4, 2)` have the same (strict)
     orientation in `s` and `d`."""
@@ -210,6 +262,15 @@ def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float, iterat
         return jnp.where(ok, new, h), w  # a degenerate fit keeps the previous estimate
 
     return jax.lax.fori_loop(0, iterations, step, (h, jnp.zeros_like(valid, h.dtype)))
+
+
+def _truncated_count(h: Array, src: Array, dst: Array, valid: Array, scale: float) -> Array:
+    """MSAC's soft inlier count `Σ max(0, 1 - x / x_k)` of homographies `(..., 3, 3)`: the
+    truncated quadratic at MAGSAC++'s bound, a few operations a match where MAGSAC++'s score
+    takes an `erfc` and an `exp`; it ranks a batch's samples as MAGSAC++'s does, near enough to
+    choose which of them MAGSAC++ scores."""
+    x = _normalised_residuals(h, src, dst, scale)
+    return jnp.sum(jnp.where(valid, jnp.maximum(1.0 - x / _X_K, 0.0), 0.0), axis=-1)
 
 
 def _evaluate(h: Array, src: Array, dst: Array, valid: Array, scale: float, threshold: float):
@@ -265,16 +326,21 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     s_search, d_search = jax.lax.stop_gradient(src), jax.lax.stop_gradient(dst)
     log_failure = math.log1p(-confidence)
 
+    search_iterations = min(_SEARCH_ITERATIONS, refine_iterations)
+
     def local_optimisation(h):
-        h_lo, w_lo = _refine(h, s_search, d_search, valid, scale, refine_iterations)
+        h_lo, w_lo = _refine(h, s_search, d_search, valid, scale, search_iterations)
         score, _, count = _evaluate(h_lo, s_search, d_search, valid, scale, threshold)
         return h_lo, w_lo, score, count
 
     def no_optimisation(h):
         return h, jnp.zeros_like(src[:, 0]), jnp.asarray(-jnp.inf, src.dtype), jnp.int32(0)
 
-    def draw(key, shape):  # uniformly among the valid matches
-        u = jax.random.uniform(key, shape, src.dtype)
+    stream = _stream_key(key)
+
+    def draw(first, shape):  # uniformly among the valid matches: words `first`, `first + 1`, ...
+        count = jnp.asarray(first, jnp.uint32) + jnp.arange(math.prod(shape), dtype=jnp.uint32)
+        u = _uniform(stream, count.reshape(shape)).astype(src.dtype)
         return order[jnp.minimum((u * num_valid).astype(jnp.int32),
                                  jnp.maximum(num_valid - 1, 0))]
 
@@ -282,25 +348,24 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
         return jnp.where(usable, _evaluate(h, s_search, d_search, valid, scale, threshold)[0],
                          -jnp.inf)
 
-    preemptive = src.shape[0] > 2 * _PREEMPTIVE_MATCHES and batch_size > _PREEMPTIVE_KEEP
-    if preemptive:
-        # a key of its own: the batches fold in the counts drawn before them, below max_hypotheses
-        probe = draw(jax.random.fold_in(key, max_hypotheses), (_PREEMPTIVE_MATCHES,))
+    if src.shape[0] > 2 * _PREEMPTIVE_MATCHES:
+        # words of their own: the samples use the first 4·max_hypotheses
+        probe = draw(4 * max_hypotheses, (_PREEMPTIVE_MATCHES,))
         s_probe, d_probe, valid_probe = s_search[probe], d_search[probe], valid[probe]
+    else:
+        s_probe, d_probe, valid_probe = s_search, d_search, valid
+    keep = min(_PREEMPTIVE_KEEP, batch_size)
 
     def body(state):
         drawn, needed, best_score, best_sample, best_raw, best_h, best_weights = state
-        sample = draw(jax.random.fold_in(key, drawn), (batch_size, 4))
+        sample = draw(4 * drawn, (batch_size, 4))
         s4, d4 = s_search[sample], d_search[sample]
         h = quad_to_quad(s4, d4)
         usable = _oriented(s4, d4) & jnp.any(h != 0, axis=(-2, -1))
-        if preemptive:
-            probed = _evaluate(h, s_probe, d_probe, valid_probe, scale, threshold)[0]
-            kept = jax.lax.top_k(jnp.where(usable, probed, -jnp.inf), _PREEMPTIVE_KEEP)[1]
-            sample, h = sample[kept], h[kept]
-            score = scores(h, usable[kept])
-        else:
-            score = scores(h, usable)
+        probed = _truncated_count(h, s_probe, d_probe, valid_probe, scale)
+        kept = jax.lax.top_k(jnp.where(usable, probed, -jnp.inf), keep)[1]
+        sample, h = sample[kept], h[kept]
+        score = scores(h, usable[kept])
         b = jnp.argmax(score)
         # LO-RANSAC: optimise only a sample that beats the best sample so far
         new_raw = score[b] > best_raw
@@ -331,6 +396,11 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
         cond, body, init)
     found = best_score > -jnp.inf
 
+    # the chosen model's local optimisation goes on to `refine_iterations` (the search ranked
+    # the candidates after the first)
+    if refine_iterations > search_iterations:
+        best_h, best_weights = _refine(best_h, s_search, d_search, valid, scale,
+                                       refine_iterations - search_iterations)
     # the final, differentiable estimate: the search's model of the chosen sample, whose
     # derivative is that of the same σ-consensus++ recomputed from the sample
     h, weights = _model_of_sample(best_h, best_weights, best_sample, src, dst, valid, scale,
@@ -374,7 +444,7 @@ def ransac_homography(
     confidence: float = 0.999,
     max_hypotheses: int = 4096,
     batch_size: int = 64,
-    refine_iterations: int = 5,
+    refine_iterations: int = 3,
     min_inliers: int = 8,
 ) -> RansacResult:
     """The homography that most matches `src[i] -> dst[i]` agree with, robust to outliers.
@@ -401,9 +471,11 @@ def ransac_homography(
       (`inliers`, `num_inliers`, the stopping rule), and MAGSAC++'s `σ_max` (weights and score
       reach 0 at `3.64·threshold`). The default is OpenCV's.
     - `confidence`: the probability, for the stopping rule, of having drawn an all-inlier sample.
-    - `max_hypotheses`: the most minimal samples drawn (rounded up to a multiple of `batch_size`).
+    - `max_hypotheses`: the most minimal samples drawn (rounded up to a multiple of `batch_size`;
+      at most 2²⁸).
     - `batch_size`: samples drawn and scored at once (one loop step).
-    - `refine_iterations`: weighted DLTs per local optimisation and in the final estimate.
+    - `refine_iterations`: weighted DLTs in the final estimate's σ-consensus++ (the search gives
+      each candidate the first; the chosen one gets the rest).
     - `min_inliers`: the fewest inliers for `success` (default 8, twice the minimal sample, so that
       a model supported only by its own sample and chance matches is not a success).
 
@@ -440,8 +512,11 @@ def ransac_homography(
                         ("refine_iterations", refine_iterations), ("min_inliers", min_inliers)):
         if not (isinstance(value, int | np.integer) and value >= 1):
             raise ValueError(f"`{name}` must be a positive int, got {value!r}")
-    dtype, out_dtype = compute_dtype(s.dtype, d.dtype)
     steps = -(-int(max_hypotheses) // int(batch_size))
+    if steps * int(batch_size) > _MOST_HYPOTHESES:
+        raise ValueError(f"`max_hypotheses` (rounded up to a multiple of `batch_size`) must be at "
+                         f"most {_MOST_HYPOTHESES}, got {steps * int(batch_size)}")
+    dtype, out_dtype = compute_dtype(s.dtype, d.dtype)
     result = _ransac(
         s.astype(dtype), d.astype(dtype), k, v, threshold=float(threshold),
         confidence=float(confidence), max_hypotheses=steps * int(batch_size),

@@ -6,6 +6,7 @@ search compiles once per dtype and transform.
 
 import cv2
 import jax
+import jax.extend.random
 import jax.numpy as jnp
 import kornia
 import numpy as np
@@ -108,6 +109,42 @@ def test_mirrored_samples_are_rejected():
     r = pj.ransac_homography(src, dst, KEY)
     assert not bool(r.success) and int(r.num_hypotheses) == 4096
     assert ransac._oriented(jnp.asarray(src[:4]), jnp.asarray(src[:4] + 3.0))
+
+
+def test_draws_are_the_words_of_jax_random_uniform():
+    # the search's draws, computed a batch at a time, are the stream `jax.random.uniform` makes
+    # (its float32 draws: 32-bit words)
+    count = jnp.arange(4096, dtype=jnp.uint32)
+    for key in (KEY, jax.random.PRNGKey(3)):
+        np.testing.assert_array_equal(ransac._uniform(ransac._stream_key(key), count),
+                                      jax.random.uniform(key, (4096,), jnp.float32))
+    words = jnp.asarray(np.random.default_rng(0).integers(0, 2**32, (3, 512)), jnp.uint32)
+    np.testing.assert_array_equal(
+        jnp.concatenate(ransac._threefry_2x32(words[0, :2], words[1], words[2])),
+        jax.extend.random.threefry_2x32(words[0, :2], jnp.concatenate([words[1], words[2]])))
+
+
+def test_the_truncated_count_keeps_magsac_best_samples():
+    # the batches are ranked by the cheap truncated count and only its best 8 scored by MAGSAC++:
+    # MAGSAC++'s own best sample must be among them
+    src, dst = (jnp.asarray(x) for x in _matches(8, 0.4, 1.0, n=300)[:2])
+    rng = np.random.default_rng(8)
+    valid = jnp.ones(300, bool)
+    scale = 1.0 / (2.0 * 3.0**2)
+    for _ in range(20):
+        sample = rng.integers(0, 300, (64, 4))
+        h = pj.quad_to_quad(src[sample], dst[sample])
+        magsac = np.asarray(ransac._evaluate(h, src, dst, valid, scale, 3.0)[0])
+        truncated = np.asarray(ransac._truncated_count(h, src, dst, valid, scale))
+        magsac, truncated = (np.where(np.isfinite(x), x, -np.inf) for x in (magsac, truncated))
+        assert np.argmax(magsac) in np.argsort(truncated)[-8:]
+
+
+def test_keys_of_other_generators_are_accepted():
+    src, dst, _ = _matches(7, 0.3, 0.5)
+    for impl in ("rbg", "unsafe_rbg"):
+        r = pj.ransac_homography(src, dst, jax.random.key(0, impl=impl))
+        assert bool(r.success) and _corner_error(r.homography) < 0.5
 
 
 # ------------------------------------------------------------------------------ batching, jit
@@ -302,6 +339,7 @@ def test_check_correspondences_covers_the_degenerate_cases():
         (dict(threshold=-1.0), ValueError, "threshold", "threshold"),
         (dict(confidence=1.0), ValueError, "confidence", "confidence"),
         (dict(batch_size=0), ValueError, "batch_size", "batch_size"),
+        (dict(max_hypotheses=2**28 + 1), ValueError, "max_hypotheses", "max_hypotheses"),
     ],
 )
 def test_bad_arguments_raise_naming_them(kwargs, error, arg, match):
