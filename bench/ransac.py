@@ -6,8 +6,8 @@ Synthetic matches: uniform points in a 640x480 image, a random homography, Gauss
 outliers. Every method sees the same matches. A trial succeeds when the mean error of the
 image rectangle's four corners is under 2 px. Times: medians over the trials, one pair at a time
 (ours jitted and compiled; each trial's time the least of REPEATS calls, for every method but
-kornia), and ours in a vmapped batch of BATCH pairs padded to one N (the median of 3 calls). kornia runs on
-the first KORNIA_TRIALS trials of each setting only (it is slow).
+kornia), and ours in a vmapped batch of BATCH pairs padded to one N (the median of 3 calls).
+kornia runs on the first KORNIA_TRIALS trials of each setting only (it is slow).
 
     python bench/ransac.py            # full
     python bench/ransac.py --quick    # a smoke run
