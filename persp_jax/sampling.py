@@ -195,10 +195,15 @@ def _pad_width(mode: str) -> int:
 def _pad_image(img: Array, padding: str, width: int) -> Array:
     if padding == "zeros":
         return jnp.pad(img, ((width, width), (width, width), (0, 0)))
-    if padding == "border" or min(img.shape[:2]) == 1:
+    if padding == "border":
         return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="edge")
-    # numpy's "reflect" (edge pixel not repeated) is the reflection about the pixel centres
-    return jnp.pad(img, ((width, width), (width, width), (0, 0)), mode="reflect")
+    # numpy's "reflect" (edge pixel not repeated) is the reflection about the pixel centres; an
+    # axis of one pixel reflects onto itself (the edge pixel), each axis on its own
+    for axis in (0, 1):
+        pads = [(0, 0)] * 3
+        pads[axis] = (width, width)
+        img = jnp.pad(img, pads, mode="edge" if img.shape[axis] == 1 else "reflect")
+    return img
 
 
 def _reflect_coordinate(c: Array, size: int) -> tuple[Array, Array]:

@@ -124,6 +124,20 @@ def test_one_pixel_wide_image():
         np.testing.assert_allclose(values, column[:5, 0], atol=1e-14)
 
 
+@pytest.mark.parametrize("mode,padding", list(itertools.product(MODES, PADDINGS)))
+@pytest.mark.parametrize("axis", [0, 1])
+def test_an_axis_of_one_pixel_leaves_the_other_axis_as_it_is(mode, padding, axis):
+    """An image one pixel tall (wide) samples along its row (column) as the same row stacked
+    twice does at the first row: each axis pads and reflects on its own."""
+    line = IMAGE[:1] if axis == 0 else IMAGE[:, :1]
+    twice = np.concatenate([line, line], axis=axis)
+    along = RNG.uniform(-1.5, line.shape[1 - axis] + 0.5, 40)
+    across = np.zeros_like(along)
+    x, y = (along, across) if axis == 0 else (across, along)
+    np.testing.assert_allclose(sample(line, x, y, mode=mode, padding=padding)[0],
+                               sample(twice, x, y, mode=mode, padding=padding)[0], atol=1e-12)
+
+
 # ---------------------------------------------------------------------------------------------
 # Edge behaviour: non-finite and huge coordinates
 # ---------------------------------------------------------------------------------------------
