@@ -298,9 +298,20 @@ def check_correspondences(
     valid matches raises.
     """
     if valid is not None:
-        check_trailing(valid, "valid", (jnp.shape(src)[-2],), "(..., N) bool (one per match)",
-                       allow_bool=True)
-        v = np.asarray(valid, bool)
+        s, d = as_points(src, "src"), as_points(dst, "dst")
+        n = s.shape[-2]
+        if d.shape[-2] != n:
+            raise ValueError(
+                f"`src` and `dst` must have the same number of points, got {n} and {d.shape[-2]}"
+            )
+        batch = broadcast_batch("src", s.shape[:-2], "dst", d.shape[:-2])
+        if weights is not None:
+            w = check_trailing(weights, "weights", (n,), f"(..., {n}) (one weight per "
+                               "correspondence)")
+            batch = broadcast_batch("src/dst", batch, "weights", w.shape[:-1])
+        v = check_trailing(valid, "valid", (n,), "(..., N) bool (one per match)", allow_bool=True)
+        broadcast_batch("src/dst/weights", batch, "valid", v.shape[:-1])
+        v = np.asarray(v, bool)
         count = v.sum(axis=-1)
         if (count < 4).any():
             raise ValueError(f"a correspondence set has only {int(count.min())} valid matches "

@@ -71,15 +71,23 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Sequence
+from typing import SupportsIndex
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax import Array
-from jaxtyping import ArrayLike, Bool, Float, Int, Shaped
+from jaxtyping import ArrayLike, Bool, Float, Int, Real, Shaped
 
-from ._checks import as_points, check_trailing, compute_dtype
+from ._checks import (
+    _describe,
+    as_array,
+    as_points,
+    check_int,
+    check_real,
+    check_trailing,
+    compute_dtype,
+)
 from ._xla import before_reduction
 from .dlt import homography_from_points
 from .synthesis import quad_to_quad, transform_points
@@ -104,6 +112,12 @@ _SEARCH_ITERATIONS = 1
 # The most hypotheses a search may draw: their 4 words each, and the probe's after them, stay
 # below 2³² (the draws' uint32 counters), and the count in int32.
 _MOST_HYPOTHESES = 2**28
+# The largest `refine_iterations` and `min_inliers`: the loop counter and the inlier count are
+# int32.
+_MOST_INT32 = 2**31 - 1
+# The range of `threshold`, in pixels: MAGSAC++'s scale `1 / (2 threshold²)` stays a normal,
+# finite float32 (and its Python square neither overflows nor underflows).
+_THRESHOLD_RANGE = (1e-16, 1e16)
 
 
 class RansacResult(eqx.Module):
@@ -420,18 +434,35 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     )
 
 
+_KEY_EXPECTED = "a JAX PRNG key (`jax.random.key(seed)` or `jax.random.PRNGKey(seed)`)"
+
+
 def _check_key(key) -> Array:
-    k = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if isinstance(key, jax.Array):
+        k = key
+    else:
+        try:  # refuses None, strings, dicts, objects and ragged sequences
+            k = as_array(key, "key")
+        except TypeError:
+            raise TypeError(f"`key` must be {_KEY_EXPECTED}, got {_describe(key)}") from None
     if jnp.issubdtype(k.dtype, jax.dtypes.prng_key):
         if k.shape != ():
             raise ValueError(f"`key` must be a single PRNG key (shape ()), got shape {k.shape}")
         return k
     if k.dtype != jnp.uint32 or k.shape != (2,):
-        raise TypeError(
-            "`key` must be a PRNG key (`jax.random.key(seed)` or `jax.random.PRNGKey(seed)`), got "
-            f"dtype {k.dtype} and shape {k.shape}"
-        )
-    return k
+        raise TypeError(f"`key` must be {_KEY_EXPECTED}, got dtype {k.dtype} and shape {k.shape}")
+    return jnp.asarray(k)
+
+
+def _check_count(value, name: str, most: int) -> int:
+    """`value` as a Python int in `[1, most]` (not a bool), or a `ValueError` naming `name`."""
+    try:
+        count = check_int(value, name, 1)
+    except ValueError:
+        count = None
+    if count is None or count > most:
+        raise ValueError(f"`{name}` must be an integer in [1, {most}], got {_describe(value)}")
+    return count
 
 
 def ransac_homography(
@@ -440,12 +471,12 @@ def ransac_homography(
     key: Shaped[ArrayLike, "*k"] | Sequence,
     *,
     valid: Bool[ArrayLike, " N"] | Sequence | None = None,
-    threshold: float = 3.0,
-    confidence: float = 0.999,
-    max_hypotheses: int = 4096,
-    batch_size: int = 64,
-    refine_iterations: int = 3,
-    min_inliers: int = 8,
+    threshold: float | Real[ArrayLike, ""] = 3.0,
+    confidence: float | Real[ArrayLike, ""] = 0.999,
+    max_hypotheses: SupportsIndex = 4096,
+    batch_size: SupportsIndex = 64,
+    refine_iterations: SupportsIndex = 3,
+    min_inliers: SupportsIndex = 8,
 ) -> RansacResult:
     """The homography that most matches `src[i] -> dst[i]` agree with, robust to outliers.
 
@@ -469,7 +500,7 @@ def ransac_homography(
     - `valid`: optional `(N,)` bool, False for padding; NaN/Inf matches count as invalid too.
     - `threshold`: reprojection error in pixels (in `dst`) below which a match is an inlier
       (`inliers`, `num_inliers`, the stopping rule), and MAGSAC++'s `σ_max` (weights and score
-      reach 0 at `3.64·threshold`). The default is OpenCV's.
+      reach 0 at `3.64·threshold`), from 1e-16 to 1e16. The default is OpenCV's.
     - `confidence`: the probability, for the stopping rule, of having drawn an all-inlier sample.
     - `max_hypotheses`: the most minimal samples drawn (rounded up to a multiple of `batch_size`;
       at most 2²⁸).
@@ -504,24 +535,29 @@ def ransac_homography(
                 f"`valid` must be a bool array of shape ({n},), got {v.dtype} of shape {v.shape}"
             )
     k = _check_key(key)
-    if not (isinstance(threshold, int | float) and threshold > 0):
-        raise ValueError(f"`threshold` must be a positive number of pixels, got {threshold!r}")
-    if not (isinstance(confidence, float) and 0 < confidence < 1):
-        raise ValueError(f"`confidence` must be a float in (0, 1), got {confidence!r}")
-    for name, value in (("max_hypotheses", max_hypotheses), ("batch_size", batch_size),
-                        ("refine_iterations", refine_iterations), ("min_inliers", min_inliers)):
-        if not (isinstance(value, int | np.integer) and value >= 1):
-            raise ValueError(f"`{name}` must be a positive int, got {value!r}")
-    steps = -(-int(max_hypotheses) // int(batch_size))
-    if steps * int(batch_size) > _MOST_HYPOTHESES:
+    threshold = check_real(threshold, "threshold", low=_THRESHOLD_RANGE[0],
+                           high=_THRESHOLD_RANGE[1])
+    try:
+        number = check_real(confidence, "confidence", low=0, high=1, low_open=True)
+    except ValueError:
+        number = None
+    if number is None or number == 1:
+        raise ValueError(f"`confidence` must be a finite real number in (0, 1), got "
+                         f"{_describe(confidence)}")
+    confidence = number
+    max_hypotheses = _check_count(max_hypotheses, "max_hypotheses", _MOST_HYPOTHESES)
+    batch_size = _check_count(batch_size, "batch_size", _MOST_HYPOTHESES)
+    refine_iterations = _check_count(refine_iterations, "refine_iterations", _MOST_INT32)
+    min_inliers = _check_count(min_inliers, "min_inliers", _MOST_INT32)
+    steps = -(-max_hypotheses // batch_size)
+    if steps * batch_size > _MOST_HYPOTHESES:
         raise ValueError(f"`max_hypotheses` (rounded up to a multiple of `batch_size`) must be at "
-                         f"most {_MOST_HYPOTHESES}, got {steps * int(batch_size)}")
+                         f"most {_MOST_HYPOTHESES}, got {steps * batch_size}")
     dtype, out_dtype = compute_dtype(s.dtype, d.dtype)
     result = _ransac(
-        s.astype(dtype), d.astype(dtype), k, v, threshold=float(threshold),
-        confidence=float(confidence), max_hypotheses=steps * int(batch_size),
-        batch_size=int(batch_size), refine_iterations=int(refine_iterations),
-        min_inliers=int(min_inliers),
+        s.astype(dtype), d.astype(dtype), k, v, threshold=threshold, confidence=confidence,
+        max_hypotheses=steps * batch_size, batch_size=batch_size,
+        refine_iterations=refine_iterations, min_inliers=min_inliers,
     )
     if out_dtype != dtype:
         result = eqx.tree_at(lambda r: (r.homography, r.score, r.weights), result,

@@ -291,3 +291,29 @@ def test_bad_dtype():
         pj.homography_from_points(np.zeros((5, 2), np.complex64), np.zeros((5, 2)))
     with pytest.raises(TypeError, match="`weights`"):
         pj.homography_from_points(np.zeros((5, 2)), np.zeros((5, 2)), np.array(["a"] * 5))
+
+
+_P = np.random.default_rng(0).uniform(0, 100, (5, 2))
+
+
+@pytest.mark.parametrize(
+    "src, dst, weights, valid, error, match",
+    [
+        (None, _P, None, [True] * 5, TypeError, "`src` must be"),
+        (np.ones(3), _P, None, [True] * 5, ValueError, "`src` must have shape"),
+        ([[0, 1], [2]], _P, None, [True] * 5, TypeError, "`src` must be"),
+        (_P, None, None, [True] * 5, TypeError, "`dst` must be"),
+        (_P, np.ones(5), None, [True] * 5, ValueError, "`dst` must have shape"),
+        (_P, _P[:4], None, [True] * 4, ValueError, "same number of points"),
+        (_P, _P, "abcde", [True] * 5, TypeError, "`weights` must be"),
+        (_P, _P, np.ones(4), [True] * 5, ValueError, "`weights` must have shape"),
+        (_P, _P, None, [True] * 4, ValueError, "`valid` must have shape"),
+        (_P, _P, None, "yes", TypeError, "`valid` must be"),
+        (np.stack([_P] * 2), _P, None, np.ones((3, 5), bool), ValueError, "do not broadcast"),
+        (np.stack([_P] * 2), np.stack([_P] * 3), None, [True] * 5, ValueError, "do not broadcast"),
+    ],
+)
+def test_check_correspondences_with_valid_checks_its_arguments(src, dst, weights, valid, error,
+                                                                 match):
+    with pytest.raises(error, match=match):
+        pj.check_correspondences(src, dst, weights, valid=valid)

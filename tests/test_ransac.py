@@ -340,6 +340,22 @@ def test_check_correspondences_covers_the_degenerate_cases():
         (dict(confidence=1.0), ValueError, "confidence", "confidence"),
         (dict(batch_size=0), ValueError, "batch_size", "batch_size"),
         (dict(max_hypotheses=2**28 + 1), ValueError, "max_hypotheses", "max_hypotheses"),
+        # keys that are no PRNG key at all
+        *[(dict(key=key), TypeError, "key", "`key` must be a JAX PRNG key")
+          for key in (None, "seed", {}, object(), [[0, 1], [2]], [0, 1], np.zeros(2, np.uint64))],
+        # not finite, or out of range
+        *[(dict(threshold=value), ValueError, "threshold", "`threshold`")
+          for value in (np.inf, -np.inf, np.nan, 0.0, 1e-200, 1e200, "3")],
+        *[(dict(confidence=value), ValueError, "confidence", "`confidence`")
+          for value in (np.inf, np.nan, 0.0, 1, np.float32(1.0), 1.5, None)],
+        # bools are no numbers
+        *[(dict(((name, True),)), ValueError, name, f"`{name}`")
+          for name in ("threshold", "confidence", "max_hypotheses", "batch_size",
+                       "refine_iterations", "min_inliers")],
+        # integers: not floats, and in range of the int32 counters
+        *[(dict(((name, value),)), ValueError, name, f"`{name}` must be an integer in [1, ")
+          for name in ("max_hypotheses", "batch_size", "refine_iterations", "min_inliers")
+          for value in (0, -1, 3.0, np.float64(4.0), 2**31, 10**12, 10**30)],
     ],
 )
 def test_bad_arguments_raise_naming_them(kwargs, error, arg, match):
@@ -351,6 +367,27 @@ def test_bad_arguments_raise_naming_them(kwargs, error, arg, match):
         assert f"parameter '{arg}'" in str(info.value) or f"parameter {arg}=" in str(info.value)
     else:
         assert match in str(info.value)
+
+
+def test_numpy_scalar_options_are_accepted():
+    src, dst, _ = _matches(0, 0.3, 0.5)
+    want = pj.ransac_homography(src, dst, KEY, confidence=float(np.float32(0.99)))
+    got = pj.ransac_homography(
+        src, dst, KEY, threshold=np.float32(3.0), confidence=np.float32(0.99),
+        max_hypotheses=np.int64(4096), batch_size=np.int32(64), refine_iterations=np.int64(3),
+        min_inliers=np.int64(8),
+    )
+    assert bool(got.success) and np.array_equal(got.homography, want.homography)
+    r = pj.ransac_homography(src, dst, KEY, threshold=np.int64(3))
+    assert bool(r.success) and np.array_equal(r.homography, pj.ransac_homography(src, dst, KEY)
+                                              .homography)
+
+
+def test_numpy_uint32_key_accepted():
+    src, dst, _ = _matches(0, 0.3, 0.5)
+    r = pj.ransac_homography(src, dst, np.asarray(jax.random.PRNGKey(0)))
+    assert np.array_equal(r.homography, pj.ransac_homography(src, dst, jax.random.PRNGKey(0))
+                          .homography)
 
 
 # ------------------------------------------------------------------------------ references
