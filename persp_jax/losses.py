@@ -182,20 +182,34 @@ class AbstractLoss(eqx.Module):
         """The residuals `r` (1-D), `Σ r² = max(Σ mask², 1) · loss`."""
 
 
-def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike, shift: ArrayLike
-                    ) -> tuple[Array, Array]:
+# How many of the values (evenly strided) give the constant shift and scale of their moments.
+_SHIFT_SAMPLES = 256
+
+
+def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike) -> tuple[Array, Array]:
     """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`.
 
-    From the moments of `values - shift` (a constant near the mean, against cancellation), which
-    are independent sums that XLA fuses into one pass over the pixels.
+    From the moments of `(values - shift) / scale`, which are independent sums that XLA fuses
+    into one pass over the pixels: `shift` the mean of a strided subset of the values (so that
+    an offset, `image + 1000`, does not cancel the variance away), `scale` the power of two
+    nearest their largest deviation from it (squares of values near 1e20, or 1e-25, would
+    overflow or underflow float32). Both are constants to the derivatives (the moments do not
+    depend on them); powers of two keep the scaling exact.
     """
-    centred = values - shift
+    values = jnp.asarray(values)
+    subset = jax.lax.stop_gradient(values[::max(1, values.shape[0] // _SHIFT_SAMPLES)])
+    shift = jnp.mean(subset, axis=0)
+    largest = jnp.max(jnp.abs(subset - shift), axis=0)
+    # (a flat subset, or one that overflows: no scaling)
+    usable = (largest > 0) & jnp.isfinite(largest)
+    scale = jnp.exp2(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))))
+    centred = (values - shift) / scale
     mean = jnp.sum(before_reduction(w2[:, None] * centred), axis=0) / total
     mean_square = jnp.sum(before_reduction(w2[:, None] * jnp.square(centred)), axis=0) / total
     var = jnp.maximum(mean_square - jnp.square(mean), 0.0)
-    floor = (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift))
-             + jnp.square(_STD_ABS_FLOOR))
-    return mean + shift, jnp.sqrt(var + floor)
+    floor = (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift / scale))
+             + jnp.square(_STD_ABS_FLOOR / scale))
+    return mean * scale + shift, jnp.sqrt(var + floor) * scale
 
 
 def template_statistics(template: Real[ArrayLike, "N C"] | Sequence,
@@ -207,9 +221,7 @@ def template_statistics(template: Real[ArrayLike, "N C"] | Sequence,
     """
     mask2 = jnp.square(mask)
     own = jnp.maximum(jnp.sum(mask2), 1.0)
-    # the template's plain mean: a constant shift near its weighted mean
-    shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
-    return own, _weighted_stats(template, mask2, own, shift)[1]
+    return own, _weighted_stats(template, mask2, own)[1]
 
 
 class PixelLoss(AbstractLoss):
@@ -307,10 +319,8 @@ class ZNCC(PixelLoss):
         """Weight inside the image `()`, then the template's and the warped values' weighted
         means and standard deviations `(C,)` each."""
         w2, inside = _inside(mask, valid)
-        # the template's plain mean: a constant shift near both images' means
-        shift = jax.lax.stop_gradient(jnp.mean(template, axis=0))
-        return (inside, *_weighted_stats(template, w2, inside, shift),
-                *_weighted_stats(warped, w2, inside, shift))
+        return (inside, *_weighted_stats(template, w2, inside),
+                *_weighted_stats(warped, w2, inside))
 
     def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
                statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
