@@ -166,23 +166,34 @@ class LevelResidual(eqx.Module):
         inside = _ramp(x) * _ramp(width - 1 - x) * _ramp(y) * _ramp(height - 1 - y)
         return jnp.where(finite, inside, 0.0)
 
-    def smoothed(self, values: Array) -> Array:
-        """`values` `(..., N, C)` blurred over `blur_grid` (unchanged without one)."""
+    def smoothed(self, values: Array, weights: Array) -> Array:
+        """`values` `(..., N, C)` blurred over `blur_grid` as a normalised convolution with the
+        template pixels' `weights` `(N,)` (the mask): `blur(w·v) / blur(w)`, so that no value of
+        a masked-out pixel reaches its neighbours (the template must be blurred the same way,
+        `refine._normalised`); 0 where the window weighs nothing. Unchanged without a
+        `blur_grid`."""
         if self.blur_grid is None:
             return values
-        grid = values.reshape(*values.shape[:-2], *self.blur_grid, values.shape[-1])
-        return blur_axes(grid, (-3, -2)).reshape(values.shape)
+        weighted = values * weights[:, None]
+        grid = weighted.reshape(*values.shape[:-2], *self.blur_grid, values.shape[-1])
+        total = blur_axes(weights.reshape(self.blur_grid), (0, 1)).reshape(-1, 1)
+        # where the window weighs nothing, so does the pixel itself: 0, without 0/0
+        some = total > 0
+        return jnp.where(some, blur_axes(grid, (-3, -2)).reshape(values.shape)
+                         / jnp.where(some, total, 1.0), 0.0)
 
-    def finite_samples(self, values: Array, finite: Array) -> tuple[Array, Array]:
+    def finite_samples(self, values: Array, finite: Array, weights: Array
+                       ) -> tuple[Array, Array]:
         """`values` `(N, C)` with those that are not finite (they weigh a NaN or Inf image pixel)
         set to 0, and `finite` `(N,)` cleared there, and where a blur over `blur_grid` takes such
-        a sample in: these pixels leave the loss as those outside the image do (a validity of 0
-        alone would not stop a NaN: 0·NaN is NaN)."""
+        a sample in with a positive weight (`weights` `(N,)`): these pixels leave the loss as
+        those outside the image do (a validity of 0 alone would not stop a NaN: 0·NaN is NaN)."""
         ok = jnp.all(jnp.isfinite(values), axis=-1)
         values = jnp.where(ok[:, None], values, 0.0)
         if self.blur_grid is not None:
-            # the blur's smallest 2-D tap weighs 1/256: any lost sample takes the sum under 1
-            ok = self.smoothed(ok[:, None].astype(values.dtype))[:, 0] > 1.0 - 1.0 / 512
+            # a sum of non-negative terms: 0 exactly when no weighted sample was lost
+            lost = jnp.where(ok, 0.0, weights).astype(values.dtype).reshape(self.blur_grid)
+            ok = blur_axes(lost, (0, 1)).reshape(-1) == 0
         return values, finite & ok
 
     def warped(self, y: Array, data: LevelData) -> tuple[Array, Array]:
@@ -195,8 +206,8 @@ class LevelResidual(eqx.Module):
         positions, finite = self.positions(self.homography(y), data)
         x, y_pos = positions.T
         values, _ = sample(data.image, x, y_pos, mode=self.mode, padding=self.padding)
-        values, finite = self.finite_samples(values, finite)
-        return self.smoothed(values), self.validity(x, y_pos, finite, data)
+        values, finite = self.finite_samples(values, finite, data.mask)
+        return self.smoothed(values, data.mask), self.validity(x, y_pos, finite, data)
 
     def __call__(self, y: Array, data: LevelData) -> Array:
         """The residuals `(M,)`, differentiable w.r.t. `y` through the dense Jacobian (the
@@ -315,7 +326,7 @@ class LevelResidual(eqx.Module):
                                                               mode=self.mode,
                                                               padding=self.padding)
         # (the sampler's derivatives of a non-finite value are 0 already)
-        values, finite = self.finite_samples(values, finite)
+        values, finite = self.finite_samples(values, finite, data.mask)
         valid = self.validity(x, y_pos, finite, data)
         # every per-pixel sample as one buffer too: else the sampling (its gathers included) is
         # recomputed inside each consumer
@@ -342,11 +353,12 @@ class LevelResidual(eqx.Module):
         # the sums of the (smoothed) values, and their gradients w.r.t. every raw value and
         # validity: (P, N, C), (P, N)
         stats, vjp_stats = jax.vjp(
-            lambda v, m: self.loss.statistics(data.template, self.smoothed(v), data.mask, m),
+            lambda v, m: self.loss.statistics(data.template, self.smoothed(v, data.mask),
+                                              data.mask, m),
             values, valid)
         flat_stats, unravel = jax.flatten_util.ravel_pytree(stats)
         basis = jnp.eye(flat_stats.size, dtype=flat_stats.dtype)
-        smoothed_values = self.smoothed(values)
+        smoothed_values = self.smoothed(values, data.mask)
         r, lin_pixel = jax.linearize(
             lambda v, m: pixel(data.template, v, data.mask, m, stats), smoothed_values, valid)
 
@@ -375,7 +387,8 @@ class LevelResidual(eqx.Module):
         def through_values(g_values, by_value, through_stats):
             # ∂r/∂y through the values, (8, M): pixel-major residuals; the blur (if any) is
             # linear, so it applies to the values' derivatives as to the values
-            jac = by_value * self.smoothed(along_y(d_values_x, d_values_y)).reshape(8, -1)
+            jac = by_value * self.smoothed(along_y(d_values_x, d_values_y),
+                                           data.mask).reshape(8, -1)
             if not self.loss.uses_values:
                 return jac
             # ... and through the sums' dependence on them

@@ -165,6 +165,19 @@ class _PerItemImplicitAdjoint(optx.ImplicitAdjoint):
         return super().apply(_solve_per_item, rewrite_fn, inputs + (primal_fn,), tags)
 
 
+class _FiniteSVD(lx.SVD):
+    """`lineax.SVD` of the operator with its non-finite entries taken as 0: the implicit
+    adjoint's linear solve at a finest iterate whose homography overflowed (corners near 1e30;
+    the refinement then fails and keeps its start) would otherwise return NaN, which the adjoint
+    raises on inside `jit`. At any other iterate the operator is finite and the solve the same."""
+
+    def init(self, operator, options):
+        finite = jax.tree.map(
+            lambda a: jnp.where(jnp.isfinite(a), a, 0.0) if eqx.is_inexact_array(a) else a,
+            lx.materialise(operator))
+        return super().init(finite, options)
+
+
 @functools.lru_cache(maxsize=32)
 def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | None = None,
                    norm=optx.rms_norm, stop_at_start: bool = False
@@ -224,6 +237,17 @@ def _border_weight(shape: tuple[int, int]) -> np.ndarray:
     return inner(shape[0])[:, None] * inner(shape[1])[None, :]
 
 
+def _normalised(filtered, template: Array, mask: Array) -> list[Array]:
+    """`filtered(mask · template) / filtered(mask)` level by level (`filtered`: `(h, w, C)` or
+    `(h, w)` -> a list of levels): the normalised convolution, in which pixels of weight 0 take
+    no part; 0 where a level's filter weighs nothing."""
+    weighted = filtered(template * mask[..., None])
+    totals = filtered(mask)
+    # where the filter weighs nothing: 0, without 0/0
+    return [jnp.where(t[..., None] > 0, w / jnp.where(t > 0, t, 1.0)[..., None], 0.0)
+            for w, t in zip(weighted, totals, strict=True)]
+
+
 def _keeps_the_view(quad: Array, start: Array) -> Array:
     """Whether `quad` `(4, 2)` is convex (`is_convex`) with the orientation of `start` (the
     sign of its shoelace area): `()` bool.
@@ -265,7 +289,10 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         return (prefiltered_levels(x, built) if options.prefilter
                 else gaussian_pyramid(x, built)[1:])
 
-    templates, images = [template] + coarser(template), [image] + coarser(image)
+    # the template's levels as normalised convolutions with its mask: a masked-out pixel's
+    # value (an occluder, a NaN set to 0) would otherwise bleed into its neighbours' blurs
+    templates = [template] + _normalised(coarser, template, mask)
+    images = [image] + coarser(image)
     masks = [mask]
     for _ in range(built - 1):
         masks.append(pyr_down(masks[-1]))
@@ -280,8 +307,9 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         # commute with a warp other than a translation, and the optimum would sit 0.05-0.6 px off
         # the true one. It is solved on the unfiltered images (`polish`), or with the blur after
         # the warp, in the template's frame, as the template's (exact for any warp).
-        stages[-1] = (0, blur(template), image, mask, (height, width))
-    adjoint = _PerItemImplicitAdjoint(linear_solver=lx.SVD())
+        stages[-1] = (0, _normalised(lambda x: [blur(x)], template, mask)[0], image, mask,
+                      (height, width))
+    adjoint = _PerItemImplicitAdjoint(linear_solver=_FiniteSVD())
 
     def problem(stage):
         """The residual and data of one level's solve."""

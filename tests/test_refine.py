@@ -103,6 +103,39 @@ def test_occlusion_with_robust_loss():
 
 
 @pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
+@pytest.mark.parametrize("prefilter", [True, False], ids=["prefilter", "no-prefilter"])
+def test_masked_template_pixels_never_reach_the_loss(polish, prefilter):
+    # whatever a masked-out template pixel holds, no level sees it: every blur of the template
+    # and of the warped image is a normalised convolution with the mask, so the result is the
+    # same to the bit
+    mask = np.ones((S, S), np.float32)
+    mask[10:30, 24:44] = 0.0
+    bright, noisy = TEMPLATE.copy(), TEMPLATE.copy()
+    bright[10:30, 24:44] = 1.0
+    noisy[10:30, 24:44] = np.random.default_rng(2).random((20, 20))
+    c0 = starts(1, 2.0, seed=4)[0]
+    kw = dict(mask=mask, polish=polish, prefilter=prefilter)
+    a, b = refine_corners(bright, IMAGE, c0, **kw), refine_corners(noisy, IMAGE, c0, **kw)
+    np.testing.assert_array_equal(np.asarray(a.corners), np.asarray(b.corners))
+    assert bool(a.success)
+    # and the unmasked 90 % are the image itself: found to the solver's tolerance
+    assert corner_error(a.corners) < 1e-3
+
+
+@pytest.mark.parametrize("fill", ["nan", "masked white"])
+def test_an_occluder_that_is_masked_or_nan_leaves_no_bias(fill):
+    # a 20 % patch that is NaN (masked out by itself) or white and masked: the rest of the
+    # template is exact, and so is the result (before the blurs were normalised: 0.1-0.7 px)
+    template, mask = TEMPLATE.copy(), np.ones((S, S), np.float32)
+    template[34:63, 2:31] = np.nan if fill == "nan" else 1.0
+    mask[34:63, 2:31] = 1.0 if fill == "nan" else 0.0
+    for c0 in starts(2, 2.0, seed=6):
+        r = refine_corners(template, IMAGE, c0, mask=mask)
+        assert bool(r.success)
+        assert corner_error(r.corners) < 1e-3
+
+
+@pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
 def test_perspective_template_is_found_without_bias(polish):
     # a template rectified from a perspective quad: a blur of the image before the warp would
     # leave ~0.05 px of bias here, since it does not commute with a warp that is not a

@@ -118,9 +118,16 @@ def test_blurred_values_are_the_warped_image_blurred_on_the_template_grid():
     blurred = LevelResidual(0, S, S, SSD(), (S, S))
     values, valid = unblurred.warped(INSIDE, DATA)
     values_blurred, valid_blurred = blurred.warped(INSIDE, DATA)
-    expected = blur(values.reshape(S, S, -1)).reshape(values.shape)
+    # a normalised convolution with the template's weights: blur(w·v) / blur(w)
+    w = DATA.mask.reshape(S, S, 1)
+    expected = (blur(values.reshape(S, S, -1) * w) / blur(w)).reshape(values.shape)
     np.testing.assert_allclose(values_blurred, expected, rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(valid_blurred, valid)
+    # ... which, with equal weights, is the blur itself
+    equal = dataclasses.replace(DATA, mask=jnp.ones_like(DATA.mask))
+    np.testing.assert_allclose(blurred.warped(INSIDE, equal)[0],
+                               blur(values.reshape(S, S, -1)).reshape(values.shape),
+                               rtol=1e-12, atol=1e-12)
 
 
 class Delegating(AbstractLoss):
