@@ -42,6 +42,22 @@ def test_zncc_ignores_gain_and_bias():
     assert loss(T, V, loss="zncc") == pytest.approx(2 * (1 - zncc), rel=1e-9)
 
 
+@pytest.mark.parametrize("offset", [0.0, 1e3, 1e4])
+@pytest.mark.parametrize("scale", [1e-8, 1e-5, 1.0, 255.0, 1e19, 1e20])
+def test_float32_statistics_keep_their_precision_at_any_offset_and_scale(offset, scale):
+    # the moments are taken about the values' own mean and scaled by a power of two: neither an
+    # offset (cancellation) nor the values' magnitude (overflow, underflow) costs the loss its
+    # precision
+    t32, v32 = np.asarray(T, np.float32), np.asarray(V, np.float32)
+    image = t32 * np.float32(scale) + np.float32(offset * scale)
+    assert loss(t32, image, loss="zncc") < 1e-4
+    assert loss(t32, v32 * np.float32(scale) + np.float32(offset * scale),
+                loss="zncc") == pytest.approx(loss(t32, v32, loss="zncc"), rel=1e-3)
+    if offset == 0.0:
+        assert loss(t32 * np.float32(scale), v32 * np.float32(scale)) == pytest.approx(
+            loss(t32, v32), rel=1e-4)
+
+
 @pytest.mark.parametrize("kind", [Charbonnier, Huber])
 def test_robust_residual(kind):
     e = jnp.array([-50.0, -1.0, -1e-3, 0.0, 1e-3, 1.0, 50.0])
