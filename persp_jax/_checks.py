@@ -69,10 +69,17 @@ def as_array(x, name: str, *, allow_bool: bool = False):
                     f"got {_describe(x)}"
                 ) from None
     dtype = jnp.dtype(a.dtype)
-    if not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)
-            or (allow_bool and dtype == jnp.bool_)):
+    if (not (jnp.issubdtype(dtype, jnp.floating) or jnp.issubdtype(dtype, jnp.integer)
+             or (allow_bool and dtype == jnp.bool_))
+            # times, and floats wider than JAX's (long double)
+            or dtype.kind in "mM" or dtype.itemsize > 8):
         got = f"{_describe(x)} of dtype {dtype}" if dtype.kind in "OUS" else f"dtype {dtype}"
         raise TypeError(f"`{name}` must be {expected}, got {got}")
+    if (isinstance(a, np.ndarray) and dtype.kind in "iu" and dtype.itemsize >= 4
+            and not jax.config.jax_enable_x64 and a.size
+            and (a.min() < np.iinfo(np.int32).min or a.max() > np.iinfo(np.int32).max)):
+        # JAX would wrap them to int32 without a word: as floats, they keep their magnitude
+        a = a.astype(np.float64)
     return a
 
 

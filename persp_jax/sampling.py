@@ -470,12 +470,26 @@ def sample(
         # Σ_inside w (img - fill) + fill = the zeros sample plus fill times the weight outside
         fill = _fill_vector(fill_value, img.shape[-1], dtype)
         shifted = img - fill
-        finite = image_is_finite(shifted) if image_finite is None else image_finite
+        finite = image_is_finite(shifted) if image_finite is None else _check_finite_flag(
+            image_finite)
         values = _sample_core(shifted, x, y, finite, mode, "zeros") + fill
     else:
-        finite = image_is_finite(img) if image_finite is None else image_finite
+        finite = image_is_finite(img) if image_finite is None else _check_finite_flag(
+            image_finite)
         values = _sample_core(img, x, y, finite, mode, padding)
     return values.reshape(x.shape + channels).astype(out_dtype), valid
+
+
+def _check_finite_flag(image_finite) -> Array:
+    """`image_finite` as a `()` bool array: a Python or NumPy bool, or a 0-d bool array (which
+    may be traced), else a `TypeError` naming it."""
+    if isinstance(image_finite, (bool, np.bool_)):
+        return jnp.asarray(image_finite)
+    flag = as_array(image_finite, "image_finite", allow_bool=True)
+    if flag.shape != () or flag.dtype != np.bool_:
+        raise TypeError("`image_finite` must be None, True, False or a 0-d bool array, got "
+                        f"shape {tuple(flag.shape)} and dtype {flag.dtype}")
+    return jnp.asarray(flag)
 
 
 def _fill_vector(fill_value, channels: int, dtype) -> Array:
@@ -504,7 +518,7 @@ def sample_with_gradient(image: Float[ArrayLike, "H W C"], x: Float[ArrayLike, "
     """
     check_choice(mode, "mode", MODES)
     check_choice(padding, "padding", PADDINGS[:3])
-    finite = image_is_finite(image) if image_finite is None else image_finite
+    finite = image_is_finite(image) if image_finite is None else _check_finite_flag(image_finite)
     if mode == "nearest":  # piecewise constant
         value = _interpolate_checked(image, x, y, finite, mode, padding, False)[0]
         return value, jnp.zeros_like(value), jnp.zeros_like(value)

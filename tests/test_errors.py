@@ -167,7 +167,8 @@ def test_zero_size_batches_give_empty_results():
 # Dtypes: bool, complex, object, strings
 # ---------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("dtype", [bool, np.complex64, object, "U3"])
+@pytest.mark.parametrize("dtype", [bool, np.complex64, object, "U3", np.longdouble,
+                                   "timedelta64[s]"])
 @pytest.mark.parametrize("fn,arg", ARRAY_ARGS)
 def test_bad_dtypes_are_type_errors(fn, arg, dtype):
     images = ("image", "template") if fn != "photometric_residuals" else ()
@@ -176,6 +177,21 @@ def test_bad_dtypes_are_type_errors(fn, arg, dtype):
     bad = CALLS[fn][arg].astype(dtype)
     message = raises_naming(arg, call, fn, types=TypeError, **{arg: bad})
     assert "dtype" in message or "Expected type" in message
+
+
+def test_integers_beyond_int32_keep_their_magnitude():
+    # without x64, JAX would wrap int64 to int32 silently (2**32 + 5 -> 5)
+    points = np.array([[2**32 + 5, 7]], np.int64)
+    out = np.asarray(pj.transform_points(np.eye(3), points))
+    np.testing.assert_allclose(out, points.astype(np.float64), rtol=1e-6)
+
+
+@pytest.mark.parametrize("bad", ["yes", [True], np.array([True, False]), 1.0, float("nan")],
+                         ids=repr)
+def test_image_finite_must_be_a_bool(bad):
+    with pytest.raises(TypeError, match="`image_finite`"):
+        pj.sample(np.ones((4, 4)), 1.0, 1.0, image_finite=bad)
+    assert float(pj.sample(np.ones((4, 4)), 1.0, 1.0, image_finite=np.bool_(True))[0]) == 1.0
 
 
 @pytest.mark.parametrize("fn", ["warp_perspective", "sample", "pyr_down", "gaussian_pyramid"])
