@@ -145,12 +145,13 @@ def check_levels(levels, name: str = "levels") -> int:
 
 
 def check_out_shape(out_shape, name: str = "out_shape") -> tuple[int, int]:
-    """`(height, width)`: two positive integers (not bools)."""
+    """`(height, width)`: a sequence of two positive integers (not bools, and not the bytes of a
+    `bytes` object)."""
     try:
         dims = tuple(out_shape)
-        ok = len(dims) == 2 and all(
-            not isinstance(d, (bool, np.bool_)) and operator.index(d) > 0 for d in dims
-        )
+        ok = (not isinstance(out_shape, (str, bytes, bytearray, dict, set)) and len(dims) == 2
+              and all(not isinstance(d, (bool, np.bool_)) and operator.index(d) > 0
+                      for d in dims))
     except TypeError:
         ok = False
     if not ok:
@@ -225,8 +226,9 @@ def check_pixel_arrays(*, template, warped, mask, valid):
     arrays = {k: jnp.asarray(as_array(v, k, allow_bool=k in ("mask", "valid")))
               for k, v in arrays.items()}
     t = arrays["template"]
-    if t.ndim not in (2, 3):
-        raise ValueError(f"`template` must have shape (N, C) or (h, w, C), got shape {t.shape}")
+    if t.ndim not in (2, 3) or t.shape[-1] < 1:
+        raise ValueError("`template` must have shape (N, C) or (h, w, C) with C >= 1, got shape "
+                         f"{t.shape}")
     expected = {"warped": t.shape, "mask": t.shape[:-1], "valid": t.shape[:-1]}
     for k, shape in expected.items():
         if arrays[k].shape != shape:

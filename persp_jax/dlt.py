@@ -63,7 +63,7 @@ from ._checks import (
     compute_dtype,
     widened_call,
 )
-from ._mat3 import Mat3, finish, matmul, unstack
+from ._mat3 import Mat3, finish, h22_noise, matmul, unstack
 
 __all__ = ["check_correspondences", "homography_from_points"]
 
@@ -214,8 +214,10 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
         undetermined=eigenvalues[..., 1] <= tolerance * eigenvalues[..., -1],
     )
     h = unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
+    noise = h22_noise(h[2], (src_forward[0][2], src_forward[1][2]))
     h = matmul(dst_inverse, matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
-    return finish(h, diagnosis.any(), eps), diagnosis
+    # entries beyond √max of the input's dtype would overflow the eigenvector's cotangent
+    return finish(h, diagnosis.any(), eps, noise, bounded=True), diagnosis
 
 
 def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:

@@ -399,6 +399,8 @@ def photometric_residuals(
     - `warped`: the image sampled where those pixels land, of the template's shape.
     - `mask`: the template's weights in `[0, 1]`, shape `(N,)` or `(h, w)`.
     - `valid`: the samples' validity in `[0, 1]` (0 outside the image), the mask's shape.
+    Weights outside `[0, 1]` are clipped to it (a 0/255 mask reads as 0/1), non-finite ones
+    count as 0.
     - `loss`: `"ssd"`, `"zncc"` or an `AbstractLoss`; `robust`: `None`, `"charbonnier"`,
       `"huber"` or an `AbstractRobust`; `robust_scale`: the scale of a kernel named by a string,
       in template standard deviations.
@@ -407,5 +409,12 @@ def photometric_residuals(
     any finite input, including all-zero weights (residuals 0) and flat patches.
     """
     loss = as_loss(loss, robust, robust_scale)
-    return loss.residuals(*check_pixel_arrays(template=template, warped=warped, mask=mask,
-                                              valid=valid))
+    template, warped, mask, valid = check_pixel_arrays(template=template, warped=warped,
+                                                       mask=mask, valid=valid)
+    return loss.residuals(template, warped, unit_weights(mask), unit_weights(valid))
+
+
+def unit_weights(weights: Array) -> Array:
+    """`weights` clipped to `[0, 1]`, non-finite ones 0: the domain every loss assumes (squared
+    weights of 1e30 would overflow; a 0/255 mask reads as 0/1)."""
+    return jnp.where(jnp.isfinite(weights), jnp.clip(weights, 0.0, 1.0), 0.0)

@@ -42,7 +42,7 @@ from ._checks import (
 )
 from ._residuals import LevelResidual, level_data
 from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
-from .losses import AbstractLoss, AbstractRobust, LossName, RobustName, as_loss
+from .losses import AbstractLoss, AbstractRobust, LossName, RobustName, as_loss, unit_weights
 from .pyramid import (
     MIN_LEVEL_SIZE,
     blur,
@@ -273,9 +273,9 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     mask = jnp.ones((height, width), dtype) if mask is None else jnp.asarray(mask, dtype)
     # a non-finite template pixel (or weight) is a masked-out one: it would make every residual
     # of the ZNCC's sums, and the blurred levels around it, NaN
-    usable = jnp.all(jnp.isfinite(template), axis=-1) & jnp.isfinite(mask)
+    usable = jnp.all(jnp.isfinite(template), axis=-1)
     template = jnp.where(usable[..., None], template, 0.0)
-    mask = jnp.where(usable, mask, 0.0)
+    mask = jnp.where(usable, unit_weights(mask), 0.0)
     # `wide_basin`: a second path from the start, through one level coarser (when the template
     # allows it); the better of the two, by the loss per covered pixel, goes on. Far starts
     # that the coarsest level alone takes to a wrong minimum are found that way.
@@ -453,7 +453,8 @@ def refine_corners(
     - `template`: `(h, w)` or `(h, w, C)`; `image`: `(H, W)` or `(H, W, C)`, the same number of
       channels. No batch dims: `jax.vmap` over `(template, image, corners)` for batches.
     - `corners`: `(4, 2)` initial corners in image pixels, TL, TR, BR, BL, as `(x, y)`.
-    - `mask`: optional `(h, w)` template weights in `[0, 1]` (0 = ignore the pixel).
+    - `mask`: optional `(h, w)` template weights in `[0, 1]` (0 = ignore the pixel); values
+      outside are clipped to it (a 0/255 mask reads as 0/1), NaN counts as 0.
     - `loss`: `"zncc"` (the default: zero-mean normalised, which ignores a gain and bias of the
       image, as OpenCV's ECC) or `"ssd"` (plain differences: only for images of the very same
       exposure), aliases of `ZNCC()` and `SSD()`, or any `AbstractLoss` (a loss of your own is

@@ -29,8 +29,9 @@ nearest, bilinear, bicubic): K weights for a window of K consecutive pixels.
   image; the weights come from the fractional part.
 
 The K × K taps of a point are K² gathers of one pixel's C values from the flat image, or K runs
-of K·C values (bicubic, and the derivative pass). `"fill"` is `fill_value` plus the zeros sample
-of `image - fill_value`. Non-finite coordinates get zero weights. Cost: one pass over the output
+of K·C values (bicubic, and the derivative pass). `"fill"` is the zeros sample of the image with
+a channel of ones appended, whose value is the weight of the taps inside: the fill times the rest
+is added. Non-finite coordinates get zero weights. Cost: one pass over the output
 reading K² pixels per point, plus a copy of the image for bicubic, `"reflection"` and `"fill"`.
 """
 
@@ -418,7 +419,9 @@ def sample(
       first and last pixel centres (`-1 -> 1`, `W -> W-2`); `"fill"` `fill_value` — the
       `"zeros"` result plus `fill_value · (1 - Σ weights of the taps inside)`, as kornia's
       `padding_mode="fill"`.
-    - `fill_value`: for `"fill"`: a scalar or one value per channel, shape `(C,)`.
+    - `fill_value`: for `"fill"`: a scalar or one value per channel, shape `(C,)` (checked for
+      every padding, used by `"fill"` only). Any value, NaN or ±Inf included: it reaches only
+      the values that weigh a tap outside, as a non-finite pixel does.
     - `image_finite`: whether every pixel of `image` is known to be finite (see "Non-finite
       pixels"); None (default): found out here, by one pass over the image (`image_is_finite`).
       A Python bool picks one path when traced; a wrong True lets a NaN spread. Under `jax.vmap`
@@ -466,17 +469,23 @@ def sample(
 
     finite = jnp.isfinite(x) & jnp.isfinite(y)
     valid = finite & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+    fill = _fill_vector(fill_value, img.shape[-1], dtype)  # checked whatever the padding
+    image_finite = image_is_finite(img) if image_finite is None else _check_finite_flag(
+        image_finite)
     if padding == "fill":
-        # Σ_inside w (img - fill) + fill = the zeros sample plus fill times the weight outside
-        fill = _fill_vector(fill_value, img.shape[-1], dtype)
-        shifted = img - fill
-        finite = image_is_finite(shifted) if image_finite is None else _check_finite_flag(
-            image_finite)
-        values = _sample_core(shifted, x, y, finite, mode, "zeros") + fill
+        # The weight of the taps inside as one more channel: the zeros sample plus the fill
+        # times the weight outside, exact for any fill (a sample of `img - fill` loses the image
+        # under a large fill, and a NaN fill would reach every value).
+        ones = jnp.ones(img.shape[:-1] + (1,), dtype)
+        both = _sample_core(jnp.concatenate([img, ones], axis=-1), x, y, image_finite, mode,
+                            "zeros")
+        outside = 1.0 - both[..., -1:]
+        # a non-finite fill reaches the values that weigh it, with no derivative, as a pixel does
+        usable = jnp.isfinite(fill)
+        values = both[..., :-1] + jnp.where(usable, jnp.where(usable, fill, 0.0) * outside,
+                                            jnp.where(outside != 0.0, fill, 0.0))
     else:
-        finite = image_is_finite(img) if image_finite is None else _check_finite_flag(
-            image_finite)
-        values = _sample_core(img, x, y, finite, mode, padding)
+        values = _sample_core(img, x, y, image_finite, mode, padding)
     return values.reshape(x.shape + channels).astype(out_dtype), valid
 
 

@@ -47,7 +47,21 @@ from ._checks import (
     compute_dtype,
     widened_call,
 )
-from ._mat3 import ZERO_EPS_FACTOR, Entry, Mat3, add_all, adj, finish, matmul, mul, stack, unstack
+from ._mat3 import (
+    ZERO_EPS_FACTOR,
+    Entry,
+    Mat3,
+    add_all,
+    adj,
+    divide,
+    finish,
+    h22_noise,
+    matmul,
+    mul,
+    power_of_two_below,
+    stack,
+    unstack,
+)
 
 __all__ = [
     "adjugate",
@@ -111,17 +125,19 @@ def _doubled_areas(p1, p2, p3) -> tuple[Array, Array, Array, Array]:
 
 
 class _Conditioned:
-    """A quad moved so that corner 0 is the origin (and in float32 scaled by a power of two to
-    about unit size), plus whether it is degenerate.
+    """A quad moved so that corner 0 is the origin and scaled by a power of two to about unit
+    size, plus whether it is degenerate.
 
     `points = (quad - centre) / scale`, corner by corner, with `centre` = corner 0: corner 0 then
     becomes the structural zero `(0, 0)`, which drops a quarter of the closed form's arithmetic.
     The differences are exact in the float64 that float32 input is computed in, and scaling by a
-    power of two is exact, so the conditioning itself loses nothing. The scale only keeps the
-    degree-10 products of `quad_to_quad` clear of overflow and underflow, so it is applied in
-    float32 compute (backends without float64) and is the static `1.0` in float64. Degenerate
-    quads are replaced by the unit square (`centre` 0) so that the arithmetic downstream, and its
-    gradient, stays finite (the caller zeroes their result).
+    power of two is exact, so the conditioning itself loses nothing. The scale comes from the
+    largest coordinate difference (no square of a raw coordinate is ever formed), so the
+    degeneracy test and the degree-10 products of `quad_to_quad` see unit-size numbers at any
+    coordinate scale: float32 quads of size 1e-20 or 1e20 px square to 1e±40, beyond float32's
+    range, and float64 ones of size 1e-100 underflow in the products. Degenerate quads are replaced
+    by the unit square (`centre` 0) so that the arithmetic downstream, and its gradient, stays
+    finite (the caller zeroes their result).
     """
 
     def __init__(self, quad: Array, eps: float):
@@ -129,38 +145,33 @@ class _Conditioned:
         # one (..., 3, 2) subtraction rather than six: XLA materialises it once instead of
         # making a separate pass over the batch for every coordinate
         relative = quad[..., 1:, :] - quad[..., :1, :]
-        corners = [(relative[..., k, 0], relative[..., k, 1]) for k in range(3)]
+        size = jnp.max(jnp.abs(relative), axis=(-2, -1))
+        # The homography does not depend on the conditioning, so it carries no gradient; a zero,
+        # subnormal or non-finite size takes the scale 1 (such a quad is found degenerate below).
+        tiny = jnp.finfo(quad.dtype).tiny
+        scale = power_of_two_below(jax.lax.stop_gradient(
+            jnp.where((size >= tiny) & jnp.isfinite(size), size, 1.0)))
+        inv_scale = 1.0 / scale  # exact: a power of two whose inverse is normal too
+        corners = [(relative[..., k, 0] * inv_scale, relative[..., k, 1] * inv_scale)
+                   for k in range(3)]
         size2 = add_all(x * x + y * y for x, y in corners)
         # NaN and Inf make every comparison False, so `ok` needs no separate isfinite pass.
         threshold = ZERO_EPS_FACTOR * eps * size2
         self.areas = _doubled_areas(*corners)
         ok = functools.reduce(jnp.logical_and, [jnp.abs(a) > threshold for a in self.areas])
-        if quad.dtype == jnp.float64:
-            # float64 holds the degree-10 products for any coordinates up to ~1e30 px, so the
-            # scale is 1 (and XLA drops it): two fewer passes over the batch on the CPU
-            scale = inv_scale = 1.0
-        else:
-            # The homography does not depend on the conditioning, so it carries no gradient.
-            size2_safe = jax.lax.stop_gradient(jnp.where(ok, size2, 1.0))
-            scale = _power_of_two_below(jnp.sqrt(size2_safe))
-            inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
         # double where: the arithmetic downstream only ever sees a valid quad
         self.points: Quad = ((0, 0),) + tuple(
-            (jnp.where(ok, mul(x, inv_scale), sx), jnp.where(ok, mul(y, inv_scale), sy))
+            (jnp.where(ok, x, sx), jnp.where(ok, y, sy))
             for (x, y), (sx, sy) in zip(corners, _SAFE_POINTS, strict=True)
         )
         self.centre = (jnp.where(ok, x0, 0.0), jnp.where(ok, y0, 0.0))
-        self.scale = scale
-        self.inv_scale = inv_scale
+        self.scale = jnp.where(ok, scale, 1.0)
+        self.inv_scale = jnp.where(ok, inv_scale, 1.0)
         self.degenerate = ~ok
 
-
-def _power_of_two_below(x: Array) -> Array:
-    """The largest power of two `<= x`, for positive normal `x`: the exponent bits of `x` alone."""
-    bits = {jnp.dtype(jnp.float32): jnp.uint32, jnp.dtype(jnp.float64): jnp.uint64}[x.dtype]
-    exponent_mask = {jnp.uint32: 0x7F800000, jnp.uint64: 0x7FF0000000000000}[bits]
-    as_int = jax.lax.bitcast_convert_type(x, bits)
-    return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
+    def origin(self) -> tuple[Array, Array]:
+        """Where the coordinate origin `(0, 0)` lies in the conditioned frame."""
+        return -self.centre[0] * self.inv_scale, -self.centre[1] * self.inv_scale
 
 
 def _prepare_quad(quad: ArrayLike | Sequence, name: str) -> tuple[Array, np.dtype]:
@@ -318,7 +329,8 @@ def quad_to_square(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Float[Arra
     def synthesise(q):
         cond = _Conditioned(q, eps)
         m = adj(_unit_square_to_quad(cond.points))
-        return finish(_denormalise(m, cond, None), cond.degenerate, eps)
+        return finish(_denormalise(m, cond, None), cond.degenerate, eps,
+                      h22_noise(m[2], cond.origin()))
 
     return widened_call(synthesise, q).astype(out_dtype)
 
@@ -381,7 +393,8 @@ def quad_to_quad(
             m = matmul(_unit_square_to_quad(cd.points), adj(_unit_square_to_quad(cs.points)))
         else:
             m = _linear_solve_normalised(cs.points, cd.points)
-        return finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps)
+        return finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps,
+                      h22_noise(m[2], cs.origin()))
 
     return widened_call(synthesise, s, d).astype(out_dtype)
 
@@ -451,7 +464,10 @@ def transform_points(
     - `points`: shape `(..., N, 2)`; the batch dims broadcast against the homography's.
     - `return_valid`: also return the `(..., N)` bool mask of points with a finite image.
 
-    **Returns:** shape `broadcast(...) + (N, 2)` (and the mask if asked).
+    **Returns:** shape `broadcast(...) + (N, 2)` (and the mask if asked), of the dtype the two
+    inputs promote to (as `jnp.result_type`: float32 points through a float64 matrix come back
+    float64); float16/bfloat16 are computed in float32 and returned as given, integers become
+    the default float dtype.
     """
     check_bool(return_valid, "return_valid")
     h = as_matrix3(homography, "homography")
@@ -468,7 +484,7 @@ def transform_points(
     magnitude = jnp.abs(wx) + jnp.abs(wy) + jnp.abs(wz)
     valid = jnp.abs(w) > jnp.finfo(dtype).eps * magnitude
     w_safe = jnp.where(valid, w, 1.0)  # double where: no inf/NaN in the gradient at w = 0
-    out = jnp.stack([xp / w_safe, yp / w_safe], axis=-1).astype(out_dtype)
+    out = divide(jnp.stack([xp, yp], axis=-1), w_safe[..., None]).astype(out_dtype)
     return (out, valid) if return_valid else out
 
 

@@ -220,7 +220,8 @@ def test_bad_counts_name_the_argument(bad):
 
 
 @pytest.mark.parametrize("bad", [(4,), (4, 0), (4.0, 4), (-1, 3), "ab", 4, (True, 3),
-                                 None, (4, 4, 1), (np.float32(4), 4)], ids=repr)
+                                 None, (4, 4, 1), (np.float32(4), 4), b"\x05\x06",
+                                 bytearray(b"\x05\x06"), {5, 6}], ids=repr)
 def test_bad_out_shapes_name_the_argument(bad):
     raises_naming("out_shape", call, "warp_perspective", out_shape=bad)
     raises_naming("out_shape", call, "rectify", out_shape=bad)

@@ -233,3 +233,27 @@ def test_refine_with_a_custom_loss_converges_on_a_photograph():
     assert np.all(np.asarray(result.success))
     assert np.max(np.abs(np.asarray(result.corners) - true)) < 0.05
     assert np.all(np.abs(starts - true).max(axis=(1, 2)) > 1.0)
+
+
+def test_weights_outside_the_unit_interval_are_clipped_and_non_finite_ones_are_zero():
+    rng = np.random.default_rng(31)
+    template, warped = rng.random((50, 2)), rng.random((50, 2))
+    mask, valid = rng.random(50), rng.random(50)
+    wild = mask.copy()
+    wild[:10], wild[10:20], wild[20:25] = 255.0, 1e30, -3.0
+    wild[25:30] = np.nan
+    clipped = mask.copy()
+    clipped[:20], clipped[20:30] = 1.0, 0.0
+    for loss in ("ssd", "zncc"):
+        got = pj.photometric_residuals(template, warped, wild, valid * 7.0, loss=loss)
+        want = pj.photometric_residuals(template, warped, clipped, np.minimum(valid * 7.0, 1.0),
+                                        loss=loss)
+        assert np.all(np.isfinite(got))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+
+
+@pytest.mark.parametrize("shape", [(5, 0), (3, 4, 0)])
+def test_no_channels_is_an_error_naming_the_template(shape):
+    with pytest.raises(ValueError, match="`template`.*C >= 1"):
+        pj.photometric_residuals(np.zeros(shape), np.zeros(shape), np.ones(shape[:-1]),
+                                 np.ones(shape[:-1]))

@@ -133,6 +133,11 @@ def test_an_occluder_that_is_masked_or_nan_leaves_no_bias(fill):
         r = refine_corners(template, IMAGE, c0, mask=mask)
         assert bool(r.success)
         assert corner_error(r.corners) < 1e-3
+    # weights beyond [0, 1] are clipped to it: a 0/255 mask (as OpenCV writes them), or one of
+    # 1e30 and -1 (squares that overflowed float32 before), reads as the 0/1 one
+    for scaled in (mask * 255.0, np.where(mask > 0, 1e30, -1.0).astype(np.float32)):
+        np.testing.assert_array_equal(refine_corners(template, IMAGE, c0, mask=scaled).corners,
+                                      r.corners)
 
 
 @pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
@@ -422,8 +427,9 @@ def test_implicit_gradients_under_vmap_equal_a_loop():
         return jnp.sum(weights * refine_corners(template, image, corners, levels=1).corners)
 
     batched = jax.vmap(jax.grad(f, argnums=(0, 1)))(templates, c0)
+    grad_one = jax.jit(jax.grad(f, argnums=(0, 1)))  # compiled once for both problems
     for k in range(len(problems)):
-        one = jax.grad(f, argnums=(0, 1))(templates[k], c0[k])
+        one = grad_one(templates[k], c0[k])
         assert np.abs(np.asarray(one[0])).max() > 0
         np.testing.assert_allclose(np.asarray(batched[0][k]), np.asarray(one[0]), rtol=1e-4,
                                    atol=1e-4 * np.abs(np.asarray(one[0])).max())

@@ -143,6 +143,31 @@ def test_an_axis_of_one_pixel_leaves_the_other_axis_as_it_is(mode, padding, axis
 # ---------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("fill", [1e12, -3e30, np.inf, np.nan])
+def test_any_fill_value_reaches_only_the_values_with_taps_outside(mode, fill):
+    """A huge or non-finite fill: every value whose taps are all inside is the zeros sample's,
+    exactly, in float32 too; the others are the fill's share (the fill itself where it is not
+    finite); and a loss that masks non-finite values has a finite gradient."""
+    image = IMAGE.astype(np.float32)
+    x, y = X.astype(np.float32), Y.astype(np.float32)
+    values, _ = sample(image, x, y, mode=mode, padding="fill", fill_value=fill)
+    zeros, _ = sample(image, x, y, mode=mode, padding="zeros")
+    ones, _ = sample(np.ones_like(image), x, y, mode=mode, padding="zeros")
+    outside = np.asarray(1.0 - ones[..., 0])
+    np.testing.assert_array_equal(values[outside == 0], zeros[outside == 0])
+    partly = outside != 0
+    expected = zeros[partly] + (fill * outside[partly, None] if np.isfinite(fill) else fill)
+    np.testing.assert_allclose(values[partly], expected, rtol=1e-6)
+
+    def loss(x, y):
+        v = sample(image, x, y, mode=mode, padding="fill", fill_value=fill)[0]
+        return jnp.sum(jnp.where(jnp.isfinite(v), v, 0.0))
+
+    for g in jax.grad(loss, argnums=(0, 1))(x, y):
+        assert np.all(np.isfinite(g))
+
+
 def test_non_finite_coordinates_are_invalid_and_nan_free():
     x = jnp.array([jnp.nan, jnp.inf, -jnp.inf, 2.0, 1e30])
     y = jnp.array([1.0, 1.0, 1.0, jnp.nan, -1e30])
@@ -354,8 +379,11 @@ def test_bad_arguments():
         sample(IMAGE[None], X, Y)
     with pytest.raises(ValueError, match="same shape"):
         sample(IMAGE, X, Y[:-1])
-    with pytest.raises(ValueError, match="fill_value"):
-        sample(IMAGE, X, Y, padding="fill", fill_value=np.zeros(2))
+    for padding in PADDINGS:  # checked whatever the padding
+        with pytest.raises(ValueError, match="fill_value"):
+            sample(IMAGE, X, Y, padding=padding, fill_value=np.zeros(2))
+        with pytest.raises(TypeError, match="fill_value"):
+            sample(IMAGE, X, Y, padding=padding, fill_value="white")
     with pytest.raises(TypeError, match="image"):
         sample(IMAGE.astype(complex), X, Y)
 

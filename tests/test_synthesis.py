@@ -429,6 +429,56 @@ def test_float64_far_from_origin():
                 assert error < 1e-9 * size, (f, size, error)
 
 
+# powers of ten a quad can be scaled by, per dtype: `square_to_quad`'s matrix has entries of the
+# quad's scale s, `quad_to_quad`'s entries from 1/s to s and derivatives to 1/s² — kept in range
+_SCALES = {np.float32: ((1e-35, 1e-20, 1e-6, 1.0, 1e6, 1e20, 1e30), (1e-18, 1e-9, 1e9, 1e18)),
+           np.float64: ((1e-150, 1e-40, 1.0, 1e40, 1e150), (1e-100, 1e100))}
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_any_coordinate_scale_gives_the_matrix_and_its_gradient(dtype):
+    """Quads scaled by powers of ten far beyond the square root of their dtype's range: the mapped
+    points and their Jacobian w.r.t. the corners (through `square_to_quad` or `quad_to_quad`, then
+    `transform_points`) are the float64 reference's."""
+    rng = np.random.default_rng(16)
+    quad, other = random_quads(rng, 2, size=1.0, offset=0.3)
+    point = np.array([[0.4, 0.7]])
+
+    def through_square(q, other, x):  # x in the unit square
+        return pj.transform_points(pj.square_to_quad(q), x)
+
+    def through_quads(q, other, x):  # x in q's frame
+        return pj.transform_points(pj.quad_to_quad(q, other), x)
+
+    for f, scales, in_frame in zip((through_square, through_quads), _SCALES[dtype], (False, True),
+                                   strict=True):
+        value, jacobian = jax.jit(f), jax.jit(jax.jacobian(f))
+        for scale in scales:
+            arguments = [a.astype(dtype) for a in (quad * scale, other * scale,
+                                                   point * scale if in_frame else point)]
+            got, jac = value(*arguments), jacobian(*arguments)
+            want = np.asarray(value(*(a.astype(np.float64) for a in arguments)))
+            want_jac = np.asarray(jacobian(*(a.astype(np.float64) for a in arguments)))
+            rtol = 1e-5 if dtype == np.float32 else 1e-12
+            assert np.all(np.isfinite(got)) and np.all(np.isfinite(jac)), (f, scale)
+            np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
+            np.testing.assert_allclose(jac, want_jac, rtol=rtol,
+                                       atol=rtol * np.abs(want_jac).max())
+
+
+@pytest.mark.parametrize("offset", [1e5, 1e6, 3e7])
+def test_float32_far_translations_keep_h22_one_as_opencv(offset):
+    """A quad `offset` px from the origin mapped to one beside it: `H[2, 2] = 1`, as
+    `cv2.getPerspectiveTransform` gives, and H = cv2's within float32 rounding."""
+    import cv2
+
+    src = random_quads(np.random.default_rng(17), 1, size=100.0)[0]
+    dst = src + offset
+    h = np.asarray(pj.quad_to_quad(src.astype(np.float32), dst.astype(np.float32)))
+    assert h[2, 2] == 1.0
+    expected = cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32))
+    np.testing.assert_allclose(h, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+
 # ---------------------------------------------------------------------------------------------
 # Degenerate and hostile input
 # ---------------------------------------------------------------------------------------------
