@@ -73,46 +73,43 @@ def matmul(p: Mat3, q: Mat3) -> Mat3:
     )  # type: ignore[return-value]
 
 
-def h22_noise(row2: tuple[Entry, Entry, Entry], origin: tuple[Entry, Entry]) -> Array:
-    """The magnitude that rounding errors in `H[2, 2]` scale with, for `H = m · N`: `m` a
-    homography between conditioned (unit-size) frames with third row `row2`, `N` the source's
-    conditioning, which takes the coordinate origin to `origin`.
-
-    `H[2, 2] = m20·o_x + m21·o_y + m22`, the homogeneous weight of the source's origin: its terms
-    are at most `max|row2| · (1 + |o_x| + |o_y|)`, and so is its rounding error over `eps`.
-    """
-    row = functools.reduce(jnp.maximum, [jnp.abs(v) for v in row2])
-    return row * (1.0 + jnp.abs(origin[0]) + jnp.abs(origin[1]))
-
-
-def finish(m: Mat3, degenerate: Array, eps: float, noise: Array | None = None,
-           bounded: bool = False) -> Array:
+def finish(m: Mat3, degenerate: Array, eps: float,
+           source: tuple[Entry, Entry, Entry] | None = None, bounded: bool = False) -> Array:
     """Stack `m` and scale it so that `H[2, 2] = 1`, or so that the largest entry is 1 where
-    `H[2, 2]` is zero at the precision of the input (machine epsilon `eps`): where
-    `|H[2, 2]| <= 64·eps·noise`, `noise` from `h22_noise` (dividing by rounding noise would give a
-    valid but absurdly scaled matrix); `noise=None` when `H[2, 2]` cannot be zero. With
-    `bounded`, also where dividing by `H[2, 2]` would make an entry larger than `√max` of the
-    input's dtype (the one whose epsilon is `eps`: 1.8e19 for float32). The zero matrix where
-    `degenerate`.
+    `H[2, 2]` is zero at the precision of the input (machine epsilon `eps`; dividing by rounding
+    noise would give a valid but absurdly scaled matrix). The zero matrix where `degenerate`.
+
+    `source = (size, c_x, c_y)`: the source points' size and a point among them, in pixels (any
+    estimate within a small factor). `H[2, 2]` is the homogeneous weight `w` of the origin,
+    `w(c) - H20·c_x - H21·c_y`: computed from numbers of the order of
+    `R = max(|H20|·size, |H21|·size, |w(c)|)` (the weight's variation across the points, and its
+    value there), it carries a rounding error of about `eps · R · (1 + (|c_x| + |c_y|) / size)`,
+    and counts as zero below 64 times that. `source=None`: `H[2, 2]` cannot be zero. With
+    `bounded`, the fallback also applies where dividing by `H[2, 2]` would make an entry larger
+    than `√max` of the input's dtype (the one whose epsilon is `eps`: 1.8e19 in float32).
 
     On the stacked `(..., 3, 3)` array, not entry by entry: XLA then materialises the nine entries
     once, in one pass, for the max, the divisor and the product to read (entry by entry, every
     entry got its own pass over the batch, recomputing the closed form: twice the time).
     """
     h = stack(m)
-    h22 = h[..., 2, 2]
+    h20, h21, h22 = h[..., 2, 0], h[..., 2, 1], h[..., 2, 2]
     largest = jnp.max(jnp.abs(h), axis=(-2, -1))
     usable = jnp.ones(h22.shape, bool)
-    if noise is not None:
-        usable &= jnp.abs(h22) > ZERO_EPS_FACTOR * eps * jax.lax.stop_gradient(noise)
+    if source is not None:
+        size, cx, cy = source
+        weight_at_c = h22 + h20 * cx + h21 * cy
+        row = jnp.maximum(jnp.maximum(jnp.abs(h20 * size), jnp.abs(h21 * size)),
+                          jnp.abs(weight_at_c))
+        noise = jax.lax.stop_gradient(row * (1.0 + (jnp.abs(cx) + jnp.abs(cy)) / size))
+        usable &= jnp.abs(h22) > ZERO_EPS_FACTOR * eps * noise
     if bounded:
         dtype = next(d for d in (jnp.float32, jnp.float64) if float(jnp.finfo(d).eps) == eps)
         usable &= largest < math.sqrt(float(jnp.finfo(dtype).max)) * jnp.abs(h22)
     # double where: the fallback divisor must itself be non-zero for the gradient to stay finite
     divisor = jnp.where(usable, h22, jnp.where(largest > jnp.finfo(h.dtype).tiny, largest, 1.0))
     # a degenerate quad's stand-in matrix is finite, so zeroing it keeps the gradient finite
-    h = divide(h, divisor[..., None, None])
-    return jnp.where(degenerate[..., None, None], 0.0, h)
+    return jnp.where(degenerate[..., None, None], 0.0, divide(h, divisor[..., None, None]))
 
 
 def power_of_two_below(x: Array) -> Array:
@@ -123,12 +120,17 @@ def power_of_two_below(x: Array) -> Array:
     return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
 
 
+@jax.custom_jvp
 def divide(values: Array, divisor: Array) -> Array:
-    """`values / divisor` (non-zero `divisor`, broadcasting) with the divisor's binary exponent
-    taken out of both first: exact, and the quotient's derivative, which squares the divisor,
-    then sees one of magnitude ~1 (a divisor below ~1e-19 or above ~1e19 in float32 would make
-    it overflow or vanish)."""
-    limit = 2.0 ** (jnp.finfo(divisor.dtype).maxexp - 28)  # keeps the inverse power normal
-    unit = 1.0 / power_of_two_below(
-        jax.lax.stop_gradient(jnp.clip(jnp.abs(divisor), 1.0 / limit, limit)))
-    return (values * unit) / (divisor * unit)
+    """`values / divisor` (non-zero `divisor`, broadcasting), whose derivative is formed as
+    `(dv - q·dd) / divisor` from the quotient `q`: JAX's own rule squares the divisor, which
+    under- or overflows for divisors beyond ~1e±19 in float32 and makes the gradient NaN."""
+    return values / divisor
+
+
+@divide.defjvp
+def _divide_jvp(primals, tangents):
+    values, divisor = primals
+    d_values, d_divisor = tangents
+    quotient = values / divisor
+    return quotient, (d_values - quotient * d_divisor) / divisor

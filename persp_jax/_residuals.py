@@ -62,7 +62,7 @@ from jax.custom_derivatives import SymbolicZero
 from ._checks import check_choice
 from ._xla import before_reduction, materialised
 from .losses import AbstractLoss, PixelLoss, template_statistics
-from .pyramid import blur_axes, from_level, to_level
+from .pyramid import blur_axes, from_level, normalised, to_level
 from .sampling import MODES, PADDINGS, Mode, Padding, sample, sample_with_gradient
 from .synthesis import rectangle_to_quad, template_corners, transform_points
 
@@ -177,10 +177,7 @@ class LevelResidual(eqx.Module):
         weighted = values * weights[:, None]
         grid = weighted.reshape(*values.shape[:-2], *self.blur_grid, values.shape[-1])
         total = blur_axes(weights.reshape(self.blur_grid), (0, 1)).reshape(-1, 1)
-        # where the window weighs nothing, so does the pixel itself: 0, without 0/0
-        some = total > 0
-        return jnp.where(some, blur_axes(grid, (-3, -2)).reshape(values.shape)
-                         / jnp.where(some, total, 1.0), 0.0)
+        return normalised(blur_axes(grid, (-3, -2)).reshape(values.shape), total)
 
     def finite_samples(self, values: Array, finite: Array, weights: Array
                        ) -> tuple[Array, Array]:

@@ -63,7 +63,7 @@ from ._checks import (
     compute_dtype,
     widened_call,
 )
-from ._mat3 import Mat3, finish, h22_noise, matmul, unstack
+from ._mat3 import Mat3, finish, matmul, unstack
 
 __all__ = ["check_correspondences", "homography_from_points"]
 
@@ -200,7 +200,7 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
     dst = jnp.where(jnp.isfinite(dst), dst, 0.0)
     weights = jnp.where((finite & weights_ok)[..., None], weights, 1.0)
     total = jnp.sum(weights, axis=-1)
-    src_n, src_forward, _ = _hartley(src, weights, total)
+    src_n, src_forward, src_inverse = _hartley(src, weights, total)
     dst_n, _, dst_inverse = _hartley(dst, weights, total)
     vector, eigenvalues = _smallest_eigenpair(_normal_matrix(src_n, dst_n, weights))
     tolerance = max((_DEGENERATE_EPS_FACTOR * eps) ** 2,
@@ -214,10 +214,11 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
         undetermined=eigenvalues[..., 1] <= tolerance * eigenvalues[..., -1],
     )
     h = unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
-    noise = h22_noise(h[2], (src_forward[0][2], src_forward[1][2]))
     h = matmul(dst_inverse, matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
-    # entries beyond √max of the input's dtype would overflow the eigenvector's cotangent
-    return finish(h, diagnosis.any(), eps, noise, bounded=True), diagnosis
+    # the points' spread and centroid, from T_src⁻¹; entries beyond √max of the input's dtype
+    # would overflow the eigenvector's cotangent
+    source = (src_inverse[0][0], src_inverse[0][2], src_inverse[1][2])
+    return finish(h, diagnosis.any(), eps, source, bounded=True), diagnosis
 
 
 def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:

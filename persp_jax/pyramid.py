@@ -119,6 +119,14 @@ def blur_axes(x: Array, axes: tuple[int, int]) -> Array:
     return _blur_axis(_blur_axis(x, axes[0]), axes[1])
 
 
+def normalised(weighted: Array, total: Array) -> Array:
+    """A normalised convolution's quotient: `weighted = filter(w·v)` over `total = filter(w)`
+    (broadcasting), 0 where the filter weighs nothing, without 0/0 (where the window weighs
+    nothing, so does the pixel itself)."""
+    some = total > 0
+    return jnp.where(some, weighted / jnp.where(some, total, 1.0), 0.0)
+
+
 def blur(image: Shaped[ArrayLike, "H W *C"] | Sequence) -> Float[Array, "H W *C"]:
     """The pyramid's binomial blur `(1, 4, 6, 4, 1) / 16` along both axes, without decimation
     (border reflected about the edge pixels): `cv2.GaussianBlur(image, (5, 5), 0)`'s kernel.

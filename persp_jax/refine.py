@@ -49,6 +49,7 @@ from .pyramid import (
     default_levels,
     from_level,
     gaussian_pyramid,
+    normalised,
     prefiltered_levels,
     pyr_down,
     to_level,
@@ -243,9 +244,7 @@ def _normalised(filtered, template: Array, mask: Array) -> list[Array]:
     no part; 0 where a level's filter weighs nothing."""
     weighted = filtered(template * mask[..., None])
     totals = filtered(mask)
-    # where the filter weighs nothing: 0, without 0/0
-    return [jnp.where(t[..., None] > 0, w / jnp.where(t > 0, t, 1.0)[..., None], 0.0)
-            for w, t in zip(weighted, totals, strict=True)]
+    return [normalised(w, t[..., None]) for w, t in zip(weighted, totals, strict=True)]
 
 
 def _keeps_the_view(quad: Array, start: Array) -> Array:

@@ -14,12 +14,15 @@ corner differences and triangle areas (about a hundred multiply-adds for `quad_t
 input is computed in float64 (on backends that have it) and rounded once, so the float32 matrix is
 the float32 rounding of the exact one even for small quads far from the origin; the extra width
 costs almost nothing in this memory-bound computation. Returned matrices are scaled so that
-`H[2, 2] = 1`; where the exact `H[2, 2]` is zero (or too small to divide by), they are scaled so
-that their largest entry is 1 instead, and stay finite.
+`H[2, 2] = 1`; where the exact `H[2, 2]` is zero (within the rounding error it can carry: the
+homogeneous weight of the source's origin), they are scaled so that their largest entry is 1
+instead, and stay finite. Derivatives of quotients are formed from the quotient, never from the
+divisor's square, so gradients stay finite for any coordinate scale the values allow.
 
 Degenerate quads (three corners collinear within `64·eps` of the quad's squared size, repeated
-corners, NaN or Inf) have no homography: for them every function here returns the zero matrix,
-which is finite, cannot be mistaken for a transform, and has zero gradient. `is_degenerate` tells
+corners, NaN or Inf, or a size beyond 1e±30 px) have no homography: for them every function here
+returns the zero matrix, which is finite, cannot be mistaken for a transform, and has zero
+gradient. `is_degenerate` tells
 which inputs those are (and gives the exact criterion); `check_quad` raises a readable error for
 them outside `jit`.
 """
@@ -55,7 +58,6 @@ from ._mat3 import (
     adj,
     divide,
     finish,
-    h22_noise,
     matmul,
     mul,
     power_of_two_below,
@@ -85,6 +87,10 @@ METHODS: tuple[str, ...] = get_args(Method)
 # Corners 1, 2, 3 of the unit square, relative to corner 0: they stand in for a degenerate quad, so
 # that the arithmetic downstream (and its gradient) stays finite.
 _SAFE_POINTS = ((1.0, 0.0), (1.0, 1.0), (0.0, 1.0))
+
+# Quads whose size (largest corner difference) is outside [2^-100, 2^100] px, about 1e±30, are
+# degenerate: beyond it the closed form's degree-10 products leave float64's range unscaled.
+_SIZE_EXPONENT = 100
 
 
 def adjugate(matrix: Real[ArrayLike, "*batch 3 3"] | Sequence) -> Float[Array, "*batch 3 3"]:
@@ -125,19 +131,21 @@ def _doubled_areas(p1, p2, p3) -> tuple[Array, Array, Array, Array]:
 
 
 class _Conditioned:
-    """A quad moved so that corner 0 is the origin and scaled by a power of two to about unit
-    size, plus whether it is degenerate.
+    """A quad moved so that corner 0 is the origin (and in float32 scaled by a power of two to
+    about unit size), plus whether it is degenerate.
 
     `points = (quad - centre) / scale`, corner by corner, with `centre` = corner 0: corner 0 then
     becomes the structural zero `(0, 0)`, which drops a quarter of the closed form's arithmetic.
     The differences are exact in the float64 that float32 input is computed in, and scaling by a
-    power of two is exact, so the conditioning itself loses nothing. The scale comes from the
-    largest coordinate difference (no square of a raw coordinate is ever formed), so the
-    degeneracy test and the degree-10 products of `quad_to_quad` see unit-size numbers at any
-    coordinate scale: float32 quads of size 1e-20 or 1e20 px square to 1e±40, beyond float32's
-    range, and float64 ones of size 1e-100 underflow in the products. Degenerate quads are replaced
-    by the unit square (`centre` 0) so that the arithmetic downstream, and its gradient, stays
-    finite (the caller zeroes their result).
+    power of two is exact, so the conditioning itself loses nothing. The scale keeps the
+    degeneracy test's squares and the degree-10 products of `quad_to_quad` in range: in float32
+    compute (backends without float64, and the float32 derivative pass of float32 input) it comes
+    from the largest coordinate difference, before any square is formed; float64 holds the
+    products unscaled for sizes of `2^±100` (1e±30) px, so there the scale is the static 1 (two
+    fewer passes over the batch on the CPU). Quads beyond that window of sizes are degenerate in
+    both, so that the two agree. Degenerate quads are replaced by the unit square (`centre` 0) so
+    that the arithmetic downstream, and its gradient, stays finite (the caller zeroes their
+    result).
     """
 
     def __init__(self, quad: Array, eps: float):
@@ -145,33 +153,43 @@ class _Conditioned:
         # one (..., 3, 2) subtraction rather than six: XLA materialises it once instead of
         # making a separate pass over the batch for every coordinate
         relative = quad[..., 1:, :] - quad[..., :1, :]
-        size = jnp.max(jnp.abs(relative), axis=(-2, -1))
-        # The homography does not depend on the conditioning, so it carries no gradient; a zero,
-        # subnormal or non-finite size takes the scale 1 (such a quad is found degenerate below).
-        tiny = jnp.finfo(quad.dtype).tiny
-        scale = power_of_two_below(jax.lax.stop_gradient(
-            jnp.where((size >= tiny) & jnp.isfinite(size), size, 1.0)))
-        inv_scale = 1.0 / scale  # exact: a power of two whose inverse is normal too
-        corners = [(relative[..., k, 0] * inv_scale, relative[..., k, 1] * inv_scale)
-                   for k in range(3)]
-        size2 = add_all(x * x + y * y for x, y in corners)
+        corners = [(relative[..., k, 0], relative[..., k, 1]) for k in range(3)]
+        if quad.dtype == jnp.float64:
+            scale = inv_scale = 1.0
+            size2 = add_all(x * x + y * y for x, y in corners)
+            in_window = (size2 >= 2.0 ** (-2 * _SIZE_EXPONENT)) & (
+                size2 <= 2.0 ** (2 * _SIZE_EXPONENT))
+        else:
+            # elementwise maxima, not a reduction: XLA fuses them with the rest
+            size = functools.reduce(jnp.maximum, [jnp.abs(c) for xy in corners for c in xy])
+            # The homography does not depend on the conditioning, so it carries no gradient; a
+            # size outside the window (or non-finite) takes the scale 1 and is degenerate.
+            in_window = (size >= 2.0 ** -_SIZE_EXPONENT) & (size <= 2.0 ** _SIZE_EXPONENT)
+            scale = power_of_two_below(jax.lax.stop_gradient(jnp.where(in_window, size, 1.0)))
+            inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
+            corners = [(x * inv_scale, y * inv_scale) for x, y in corners]
+            size2 = add_all(x * x + y * y for x, y in corners)
         # NaN and Inf make every comparison False, so `ok` needs no separate isfinite pass.
         threshold = ZERO_EPS_FACTOR * eps * size2
         self.areas = _doubled_areas(*corners)
-        ok = functools.reduce(jnp.logical_and, [jnp.abs(a) > threshold for a in self.areas])
+        ok = functools.reduce(jnp.logical_and,
+                              [jnp.abs(a) > threshold for a in self.areas] + [in_window])
         # double where: the arithmetic downstream only ever sees a valid quad
         self.points: Quad = ((0, 0),) + tuple(
             (jnp.where(ok, x, sx), jnp.where(ok, y, sy))
             for (x, y), (sx, sy) in zip(corners, _SAFE_POINTS, strict=True)
         )
         self.centre = (jnp.where(ok, x0, 0.0), jnp.where(ok, y0, 0.0))
-        self.scale = jnp.where(ok, scale, 1.0)
-        self.inv_scale = jnp.where(ok, inv_scale, 1.0)
+        self.size = jax.lax.stop_gradient(jnp.where(ok, jnp.sqrt(size2) * scale, 1.0))
+        self.scale = scale if isinstance(scale, float) else jnp.where(ok, scale, 1.0)
+        self.inv_scale = inv_scale if isinstance(inv_scale, float) else jnp.where(ok, inv_scale,
+                                                                                   1.0)
         self.degenerate = ~ok
 
-    def origin(self) -> tuple[Array, Array]:
-        """Where the coordinate origin `(0, 0)` lies in the conditioned frame."""
-        return -self.centre[0] * self.inv_scale, -self.centre[1] * self.inv_scale
+    def source(self) -> tuple[Array, Array, Array]:
+        """The quad as `finish` takes it: `(size, x0, y0)`, its size (within a factor of 2) and
+        corner 0, in pixels."""
+        return self.size, self.centre[0], self.centre[1]
 
 
 def _prepare_quad(quad: ArrayLike | Sequence, name: str) -> tuple[Array, np.dtype]:
@@ -187,7 +205,9 @@ def is_degenerate(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Bool[Array,
     triangles formed by three of its corners has doubled area at most
     `64·eps·(|p_1|² + |p_2|² + |p_3|²)`, `eps` the machine epsilon of the input's float dtype
     (float32: 64·eps ≈ 7.6e-6), or any coordinate is NaN or Inf. Repeated corners are a special
-    case of collinear ones. Works under `jit` and `vmap`.
+    case of collinear ones. Quads of a size (largest coordinate difference between corner 0 and
+    another) outside about `2^±100` px (1e±30) are degenerate too: the closed form's products
+    leave the floating-point range there. Works under `jit` and `vmap`.
 
     **Arguments:** `quad`, shape `(..., 4, 2)`.
 
@@ -329,8 +349,7 @@ def quad_to_square(quad: Real[ArrayLike, "*batch 4 2"] | Sequence) -> Float[Arra
     def synthesise(q):
         cond = _Conditioned(q, eps)
         m = adj(_unit_square_to_quad(cond.points))
-        return finish(_denormalise(m, cond, None), cond.degenerate, eps,
-                      h22_noise(m[2], cond.origin()))
+        return finish(_denormalise(m, cond, None), cond.degenerate, eps, cond.source())
 
     return widened_call(synthesise, q).astype(out_dtype)
 
@@ -393,8 +412,7 @@ def quad_to_quad(
             m = matmul(_unit_square_to_quad(cd.points), adj(_unit_square_to_quad(cs.points)))
         else:
             m = _linear_solve_normalised(cs.points, cd.points)
-        return finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps,
-                      h22_noise(m[2], cs.origin()))
+        return finish(_denormalise(m, cs, cd), cs.degenerate | cd.degenerate, eps, cs.source())
 
     return widened_call(synthesise, s, d).astype(out_dtype)
 

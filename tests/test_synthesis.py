@@ -431,8 +431,8 @@ def test_float64_far_from_origin():
 
 # powers of ten a quad can be scaled by, per dtype: `square_to_quad`'s matrix has entries of the
 # quad's scale s, `quad_to_quad`'s entries from 1/s to s and derivatives to 1/s² — kept in range
-_SCALES = {np.float32: ((1e-35, 1e-20, 1e-6, 1.0, 1e6, 1e20, 1e30), (1e-18, 1e-9, 1e9, 1e18)),
-           np.float64: ((1e-150, 1e-40, 1.0, 1e40, 1e150), (1e-100, 1e100))}
+_SCALES = {np.float32: ((1e-28, 1e-20, 1e-6, 1.0, 1e6, 1e20, 1e28), (1e-18, 1e-9, 1e9, 1e18)),
+           np.float64: ((1e-28, 1e-10, 1.0, 1e10, 1e28), (1e-28, 1e28))}
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -464,6 +464,19 @@ def test_any_coordinate_scale_gives_the_matrix_and_its_gradient(dtype):
             np.testing.assert_allclose(got, want, rtol=rtol, atol=rtol * np.abs(want).max())
             np.testing.assert_allclose(jac, want_jac, rtol=rtol,
                                        atol=rtol * np.abs(want_jac).max())
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_sizes_beyond_the_window_are_degenerate(dtype):
+    """Beyond 1e±30 px the closed form's products leave float64's range: such quads are flagged
+    and give the zero matrix, with a zero gradient."""
+    quad = random_quads(np.random.default_rng(18), 1, size=1.0)[0]
+    for scale in (1e-33, 1e33):
+        q = (quad * scale).astype(dtype)
+        assert bool(pj.is_degenerate(q))
+        np.testing.assert_array_equal(pj.square_to_quad(q), 0.0)
+        g = jax.grad(lambda q: jnp.sum(pj.quad_to_quad(q, quad.astype(dtype))))(q)
+        np.testing.assert_array_equal(g, 0.0)
 
 
 @pytest.mark.parametrize("offset", [1e5, 1e6, 3e7])
