@@ -112,14 +112,6 @@ def finish(m: Mat3, degenerate: Array, eps: float,
     return jnp.where(degenerate[..., None, None], 0.0, divide(h, divisor[..., None, None]))
 
 
-def power_of_two_below(x: Array) -> Array:
-    """The largest power of two `<= x`, for positive normal `x`: the exponent bits of `x` alone."""
-    bits = {jnp.dtype(jnp.float32): jnp.uint32, jnp.dtype(jnp.float64): jnp.uint64}[x.dtype]
-    exponent_mask = {jnp.uint32: 0x7F800000, jnp.uint64: 0x7FF0000000000000}[bits]
-    as_int = jax.lax.bitcast_convert_type(x, bits)
-    return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
-
-
 @jax.custom_jvp
 def divide(values: Array, divisor: Array) -> Array:
     """`values / divisor` (non-zero `divisor`, broadcasting), whose derivative is formed as

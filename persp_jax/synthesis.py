@@ -60,7 +60,6 @@ from ._mat3 import (
     finish,
     matmul,
     mul,
-    power_of_two_below,
     stack,
     unstack,
 )
@@ -165,7 +164,7 @@ class _Conditioned:
             # The homography does not depend on the conditioning, so it carries no gradient; a
             # size outside the window (or non-finite) takes the scale 1 and is degenerate.
             in_window = (size >= 2.0 ** -_SIZE_EXPONENT) & (size <= 2.0 ** _SIZE_EXPONENT)
-            scale = power_of_two_below(jax.lax.stop_gradient(jnp.where(in_window, size, 1.0)))
+            scale = _power_of_two_below(jax.lax.stop_gradient(jnp.where(in_window, size, 1.0)))
             inv_scale = 1.0 / scale  # exact: scaling by a power of two and back loses nothing
             corners = [(x * inv_scale, y * inv_scale) for x, y in corners]
             size2 = add_all(x * x + y * y for x, y in corners)
@@ -181,15 +180,22 @@ class _Conditioned:
         )
         self.centre = (jnp.where(ok, x0, 0.0), jnp.where(ok, y0, 0.0))
         self.size = jax.lax.stop_gradient(jnp.where(ok, jnp.sqrt(size2) * scale, 1.0))
-        self.scale = scale if isinstance(scale, float) else jnp.where(ok, scale, 1.0)
-        self.inv_scale = inv_scale if isinstance(inv_scale, float) else jnp.where(ok, inv_scale,
-                                                                                   1.0)
+        self.scale = scale
+        self.inv_scale = inv_scale
         self.degenerate = ~ok
 
     def source(self) -> tuple[Array, Array, Array]:
-        """The quad as `finish` takes it: `(size, x0, y0)`, its size (within a factor of 2) and
-        corner 0, in pixels."""
+        """The quad as `finish` takes it: `(size, x0, y0)`, its size (the root of the corner
+        differences' squared lengths) and corner 0, in pixels."""
         return self.size, self.centre[0], self.centre[1]
+
+
+def _power_of_two_below(x: Array) -> Array:
+    """The largest power of two `<= x`, for positive normal `x`: the exponent bits of `x` alone."""
+    bits = {jnp.dtype(jnp.float32): jnp.uint32, jnp.dtype(jnp.float64): jnp.uint64}[x.dtype]
+    exponent_mask = {jnp.uint32: 0x7F800000, jnp.uint64: 0x7FF0000000000000}[bits]
+    as_int = jax.lax.bitcast_convert_type(x, bits)
+    return jax.lax.bitcast_convert_type(as_int & bits(exponent_mask), x.dtype)
 
 
 def _prepare_quad(quad: ArrayLike | Sequence, name: str) -> tuple[Array, np.dtype]:
