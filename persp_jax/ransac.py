@@ -47,6 +47,14 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    other `refine_iterations - 1`. One iteration ranks the candidates, and a search that finds a
    new best in most of its batches (a vmapped batch of pairs does the work of every branch at
    every step) pays for one DLT a batch rather than `refine_iterations`.
+   *The noise scale of the final iterations.* MAGSAC++'s weights fall as a residual nears
+   `3.64·σ_max`: with `σ_max = threshold` they under-weight the inliers' own tail where the noise
+   is large for the threshold (2 px of noise at 3 px), and the estimate loses accuracy. The
+   iterations after the search's first use `σ_max = max(threshold, 3 σ̂)`, `σ̂` the inliers' noise
+   per coordinate estimated from the chosen model: the median residual of the valid matches
+   within its bound `3.64·threshold`, over the median `√(2 ln 2)` of the residual of 2-D Gaussian
+   noise of unit scale. Where the noise is at most a third of the threshold (the threshold rule of
+   thumb), nothing changes.
 5. **Stopping rule.** After each batch the adaptive RANSAC bound is updated from the best model's
    inlier ratio `ε` (matches with `r < threshold` over valid matches): the search stops once
    `log(1 - confidence) / log(1 - ε⁴)` hypotheses have been drawn, or at `max_hypotheses`
@@ -55,9 +63,10 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
 6. **The final estimate** is the local optimisation of the best sample (all `refine_iterations`),
    a differentiable function of the matches: the choice of the sample is piecewise constant, and
    everything after it (`quad_to_quad` of its four matches, then the σ-consensus++ iterations) is
-   smooth but for the weights' kink at `r = 3.64·threshold`. Its value is the search's, continued;
+   smooth but for the weights' kink at `r = 3.64·σ_max`. Its value is the search's, continued;
    its derivative (a custom JVP) is that of recomputing it from the sample, through the soft
-   weights of the weighted DLTs, and finite. A call that takes no derivative does not recompute.
+   weights of the weighted DLTs (`σ̂` held constant, as the sample is), and finite. A call that
+   takes no derivative does not recompute.
 
 Bad input never raises inside `jit`: NaN/Inf matches are treated as invalid (dropped, with zero
 gradient); fewer than 4 valid matches, all samples degenerate (identical or collinear matches),
@@ -100,6 +109,13 @@ __all__ = ["RansacResult", "ransac_homography"]
 _SIGMA_QUANTILE = 3.64
 _X_K = _SIGMA_QUANTILE**2 / 2
 _SIGMA_MAX_PER_THRESHOLD = 1.0
+# The final iterations' σ_max is at least this many times the inliers' estimated noise scale σ̂
+# per coordinate (`_noise_scale`), which is the median residual over this ratio (the median of the
+# residual of 2-D Gaussian noise of unit scale, a Rayleigh variable).
+_SIGMA_MAX_PER_NOISE = 3.0
+_RAYLEIGH_MEDIAN = math.sqrt(2.0 * math.log(2.0))
+# ... read off the counts of the matches below this many residuals (`_final_scale`)
+_MEDIAN_GRID = 48
 # Preemptive scoring: each batch's samples are first ranked by the truncated count, on this many
 # matches drawn at random (once per call) where there are more than twice as many, and only the
 # best `_PREEMPTIVE_KEEP` of them are scored by MAGSAC++ on all the matches.
@@ -195,7 +211,7 @@ def _magsac(x: Array) -> tuple[Array, Array]:
     return jnp.maximum(g - _G_K, 0.0) / _WEIGHT_0, jnp.maximum(1.0 - loss / _LOSS_K, 0.0)
 
 
-def _normalised_residuals(h: Array, src: Array, dst: Array, scale: float) -> Array:
+def _normalised_residuals(h: Array, src: Array, dst: Array, scale: float | Array) -> Array:
     """`|H·src - dst|² / (2σ_max²)`, `(..., N)`, for homographies `(..., 3, 3)` and matches
     `(N, 2)`; `inf` for a match whose image is at or near the line at infinity.
 
@@ -265,9 +281,10 @@ def _oriented(s: Array, d: Array) -> Array:
     return jnp.all(areas(s) * areas(d) > 0, axis=-1)
 
 
-def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float, iterations: int):
-    """σ-consensus++: `iterations` MAGSAC++-weighted DLTs from `h`; returns the estimate and the
-    weights of the last DLT."""
+def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float | Array,
+            iterations: int):
+    """σ-consensus++: `iterations` MAGSAC++-weighted DLTs from `h` (`scale = 1 / (2σ_max²)`);
+    returns the estimate and the weights of the last DLT."""
 
     def step(_, carry):
         h, _ = carry
@@ -276,6 +293,32 @@ def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float, iterat
         return jnp.where(ok, new, h), w  # a degenerate fit keeps the previous estimate
 
     return jax.lax.fori_loop(0, iterations, step, (h, jnp.zeros_like(valid, h.dtype)))
+
+
+def _final_scale(h: Array, src: Array, dst: Array, valid: Array, scale: float) -> Array:
+    """`1 / (2σ_max²)` for the final σ-consensus++ iterations from the chosen model `h`:
+    `σ_max = max(threshold, 3σ̂)` (`scale` is the threshold's), `σ̂` the median residual of the
+    valid matches within MAGSAC++'s bound over `√(2 ln 2)`; `scale` where no match is within it.
+
+    The median is read off the matches' counts below a grid of residuals (linear between grid
+    points) that starts where `σ_max` starts to grow: XLA:CPU's sort of a thousand residuals cost
+    more than the rest of the search."""
+    x = _normalised_residuals(h, src, dst, scale)
+    inside = valid & (x < _X_K)
+    half = jnp.sum(inside, dtype=jnp.int32).astype(x.dtype) / 2
+    # residuals in units of σ_max, from σ̂ = σ_max / 3 to the bound (which every match inside
+    # is below)
+    grid = jnp.linspace(_RAYLEIGH_MEDIAN / _SIGMA_MAX_PER_NOISE, _SIGMA_QUANTILE, _MEDIAN_GRID,
+                        dtype=x.dtype)
+    below = jnp.sum(inside[:, None] & (x[:, None] < grid**2 / 2), axis=0).astype(x.dtype)
+    above = jnp.sum(below < half)  # the first grid point with at least half the matches below
+    previous = jnp.maximum(above - 1, 0)
+    fraction = (half - below[previous]) / jnp.maximum(below[above] - below[previous], 1.0)
+    median = grid[0] + (previous + jnp.clip(fraction, 0.0, 1.0)) * (grid[1] - grid[0])
+    # σ_max grows by 3σ̂ / σ_max = 3·median / √(2 ln 2) where the median is past the grid's start
+    growth = jnp.where((above > 0) & (half > 0),
+                       (_SIGMA_MAX_PER_NOISE * median / _RAYLEIGH_MEDIAN) ** 2, 1.0)
+    return scale / growth
 
 
 def _truncated_count(h: Array, src: Array, dst: Array, valid: Array, scale: float) -> Array:
@@ -296,12 +339,13 @@ def _evaluate(h: Array, src: Array, dst: Array, valid: Array, scale: float, thre
     return score, inliers, jnp.sum(inliers, axis=-1, dtype=jnp.int32)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(6, 7))
-def _model_of_sample(h, weights, sample, src, dst, valid, scale, iterations):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7, 8))
+def _model_of_sample(h, weights, sample, src, dst, valid, final_scale, scale, iterations):
     """`(h, weights)`, the search's σ-consensus++ result for `sample`, passed through: its value.
 
-    Its derivative is that of recomputing it, `_refine(quad_to_quad(src[sample], dst[sample]),
-    ...)`, w.r.t. `src` and `dst`: the estimate is a smooth function of the matches once the
+    Its derivative is that of recomputing it — `_refine(quad_to_quad(src[sample], dst[sample]),
+    ...)` for `iterations[0]` iterations at `scale`, then `iterations[1]` at `final_scale` (a
+    constant) — w.r.t. `src` and `dst`: the estimate is a smooth function of the matches once the
     sample is chosen. Only a derivative pays for the recomputation; a plain call does not.
     """
     return h, weights
@@ -309,11 +353,13 @@ def _model_of_sample(h, weights, sample, src, dst, valid, scale, iterations):
 
 @_model_of_sample.defjvp
 def _model_of_sample_jvp(scale, iterations, primals, tangents):
-    h, weights, sample, src, dst, valid = primals
+    h, weights, sample, src, dst, valid, final_scale = primals
     d_src, d_dst = tangents[3], tangents[4]
+    first, rest = iterations
 
     def model(s, d):
-        return _refine(quad_to_quad(s[sample], d[sample]), s, d, valid, scale, iterations)
+        fit = _refine(quad_to_quad(s[sample], d[sample]), s, d, valid, scale, first)
+        return _refine(fit[0], s, d, valid, final_scale, rest) if rest else fit
 
     return (h, weights), jax.jvp(model, (src, dst), (d_src, d_dst))[1]
 
@@ -411,14 +457,15 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     found = best_score > -jnp.inf
 
     # the chosen model's local optimisation goes on to `refine_iterations` (the search ranked
-    # the candidates after the first)
-    if refine_iterations > search_iterations:
-        best_h, best_weights = _refine(best_h, s_search, d_search, valid, scale,
-                                       refine_iterations - search_iterations)
+    # the candidates after the first), at a σ_max no smaller than 3 times its inliers' noise
+    rest = refine_iterations - search_iterations
+    final_scale = _final_scale(best_h, s_search, d_search, valid, scale)
+    if rest:
+        best_h, best_weights = _refine(best_h, s_search, d_search, valid, final_scale, rest)
     # the final, differentiable estimate: the search's model of the chosen sample, whose
     # derivative is that of the same σ-consensus++ recomputed from the sample
-    h, weights = _model_of_sample(best_h, best_weights, best_sample, src, dst, valid, scale,
-                                  refine_iterations)
+    h, weights = _model_of_sample(best_h, best_weights, best_sample, src, dst, valid,
+                                  final_scale, scale, (search_iterations, rest))
     score, inliers, count = _evaluate(h, src, dst, valid, scale, threshold)
     success = (found & (count >= min_inliers) & jnp.all(jnp.isfinite(h))
                & jnp.any(h != 0))
@@ -500,7 +547,10 @@ def ransac_homography(
     - `valid`: optional `(N,)` bool, False for padding; NaN/Inf matches count as invalid too.
     - `threshold`: reprojection error in pixels (in `dst`) below which a match is an inlier
       (`inliers`, `num_inliers`, the stopping rule), and MAGSAC++'s `σ_max` (weights and score
-      reach 0 at `3.64·threshold`), from 1e-16 to 1e16. The default is OpenCV's.
+      reach 0 at `3.64·threshold`), from 1e-16 to 1e16. The default is OpenCV's. The final
+      σ-consensus++ iterations widen `σ_max` to 3 times the inliers' measured noise where that
+      is larger (noise above a third of the threshold), so that the inliers' own tail keeps its
+      weight.
     - `confidence`: the probability, for the stopping rule, of having drawn an all-inlier sample.
     - `max_hypotheses`: the most minimal samples drawn (rounded up to a multiple of `batch_size`;
       at most 2²⁸).

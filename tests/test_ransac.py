@@ -140,6 +140,35 @@ def test_the_truncated_count_keeps_magsac_best_samples():
         assert np.argmax(magsac) in np.argsort(truncated)[-8:]
 
 
+@pytest.mark.parametrize("noise", [0.5, 1.5, 2.0, 3.0])
+def test_the_final_sigma_max_is_three_times_the_measured_noise(noise):
+    # σ_max = max(threshold, 3σ̂), σ̂ measured on the model's inliers among uniform outliers
+    src, dst, _ = _matches(9, 0.5, noise, n=2000)
+    threshold = 3.0
+    scale = 1.0 / (2.0 * threshold**2)
+    final = ransac._final_scale(jnp.asarray(H_TRUE), jnp.asarray(src), jnp.asarray(dst),
+                                jnp.ones(2000, bool), scale)
+    sigma_max = (2.0 * float(final)) ** -0.5
+    # the window 3.64·threshold truncates the tail of 3 px noise: σ̂ a little low there
+    np.testing.assert_allclose(sigma_max, max(threshold, 3.0 * noise),
+                               rtol=0.04 if noise < 3 else 0.12)
+    if 3.0 * noise <= threshold:
+        assert float(final) == scale
+    nobody = ransac._final_scale(jnp.asarray(H_TRUE), jnp.asarray(src), jnp.asarray(dst),
+                                 jnp.zeros(2000, bool), scale)
+    assert float(nobody) == scale
+
+
+def test_inliers_keep_their_weight_under_noise_near_the_threshold():
+    # 2 px of noise at a 3 px threshold: weights with σ_max = threshold average ~0.83 over the
+    # inliers (their tail is down-weighted, and the estimate loses accuracy); the final
+    # iterations' σ_max of 3σ̂ gives them ~0.97
+    for seed in range(3):
+        src, dst, is_inlier = _matches(seed, 0.3, 2.0)
+        r = pj.ransac_homography(src, dst, KEY)
+        assert bool(r.success)
+        assert float(np.mean(np.asarray(r.weights)[is_inlier])) > 0.9
+
 def test_keys_of_other_generators_are_accepted():
     src, dst, _ = _matches(7, 0.3, 0.5)
     for impl in ("rbg", "unsafe_rbg"):
@@ -231,8 +260,9 @@ def test_jit_does_not_recompile_for_other_valid_counts():
 # ------------------------------------------------------------------------------ gradients
 
 
-def test_gradient_matches_finite_differences():
-    src, dst, _ = _matches(5, 0.25, 0.5, n=N)
+@pytest.mark.parametrize("noise", [0.5, 2.0])  # 2 px: the final iterations' σ_max widened
+def test_gradient_matches_finite_differences(noise):
+    src, dst, _ = _matches(5, 0.25, noise, n=N)
     probe = np.random.default_rng(0).normal(size=(3, 3))
 
     def f(s, d):
