@@ -347,15 +347,14 @@ class LevelResidual(eqx.Module):
             return d.reshape(3, -1, 3).transpose(1, 0, 2).reshape(-1, 9) @ d_h.reshape(9, -1)
 
         pixel = functools.partial(self.loss.pixel_residuals, template_stats=data.template_stats)
-        # the sums of the (smoothed) values, and their gradients w.r.t. every raw value and
+        # the sums of the (smoothed) values, and their gradients w.r.t. every smoothed value and
         # validity: (P, N, C), (P, N)
+        smoothed_values = self.smoothed(values, data.mask)
         stats, vjp_stats = jax.vjp(
-            lambda v, m: self.loss.statistics(data.template, self.smoothed(v, data.mask),
-                                              data.mask, m),
-            values, valid)
+            lambda s, m: self.loss.statistics(data.template, s, data.mask, m),
+            smoothed_values, valid)
         flat_stats, unravel = jax.flatten_util.ravel_pytree(stats)
         basis = jnp.eye(flat_stats.size, dtype=flat_stats.dtype)
-        smoothed_values = self.smoothed(values, data.mask)
         r, lin_pixel = jax.linearize(
             lambda v, m: pixel(data.template, v, data.mask, m, stats), smoothed_values, valid)
 
@@ -384,13 +383,21 @@ class LevelResidual(eqx.Module):
         def through_values(g_values, by_value, through_stats):
             # ∂r/∂y through the values, (8, M): pixel-major residuals; the blur (if any) is
             # linear, so it applies to the values' derivatives as to the values
-            jac = by_value * self.smoothed(along_y(d_values_x, d_values_y),
-                                           data.mask).reshape(8, -1)
+            rows = self.smoothed(along_y(d_values_x, d_values_y), data.mask)  # (8, N, C)
+            jac = by_value * rows.reshape(8, -1)
             if not self.loss.uses_values:
                 return jac
-            # ... and through the sums' dependence on them
-            d_stats = sums_along_y(*(jnp.sum(g_values * d, axis=-1)
-                                     for d in (d_values_x, d_values_y)))
+            # ... and through the sums' dependence on them (`g_values`: their gradients w.r.t.
+            # the smoothed values)
+            if self.blur_grid is None:
+                d_stats = sums_along_y(*(jnp.sum(g_values * d, axis=-1)
+                                         for d in (d_values_x, d_values_y)))
+            else:
+                # against the blurred rows: the blur's transpose of the P gradients, into which
+                # XLA:CPU fused their per-pixel computation once for each of its taps, is not
+                # formed
+                d_stats = jnp.einsum("pnc,knc->pk", g_values, rows,
+                                     precision=jax.lax.Precision.HIGHEST)
             return jac + jnp.matmul(d_stats.T, through_stats,
                                     precision=jax.lax.Precision.HIGHEST)
 
