@@ -4,7 +4,9 @@ Real matches: SIFT (OpenCV) between skimage.data photographs and perspective war
 known homographies, with a gain change and noise; the matcher's own outliers (Lowe's ratio 0.85).
 Synthetic matches: uniform points in a 640x480 image, a random homography, Gaussian noise, uniform
 outliers. Every method sees the same matches. A trial succeeds when the mean error of the
-image rectangle's four corners is under 2 px. Times: medians over the trials, one pair at a time
+image rectangle's four corners is under 2 px. Ours is also compared with `USAC_MAGSAC` trial by
+trial: the geometric mean of the ratio of the two errors, the standard error of its log, and the
+fraction of trials where ours is lower. Times: medians over the trials, one pair at a time
 (ours jitted and compiled; each trial's time the least of REPEATS calls, for every method but
 kornia), and ours in a vmapped batch of BATCH pairs padded to one N (the median of 3 calls).
 kornia runs on the first KORNIA_TRIALS trials of each setting only (it is slow).
@@ -186,7 +188,17 @@ def evaluate(trials, n_pad, label, rows):
     for m in methods:
         e = np.array(errors[m])
         t_ms = np.median(times[m]) * 1e3
-        extra = f"  batched {np.median(batch_t) * 1e3:7.3f} ms/pair" if m == "ours" else ""
+        extra = ""
+        if m == "ours":
+            # paired over the same trials: medians of a few dozen trials differ by several %
+            # by chance, the per-trial ratio much less
+            magsac = np.array(errors["cv MAGSAC"])
+            both = np.isfinite(e) & np.isfinite(magsac) & (magsac > 0)
+            log_ratio = np.log(e[both] / magsac[both])
+            spread = log_ratio.std() / np.sqrt(max(len(log_ratio) - 1, 1))
+            extra = (f"  batched {np.median(batch_t) * 1e3:7.3f} ms/pair  err/MAGSAC "
+                     f"{np.exp(log_ratio.mean()):5.3f} (±{spread:.3f} in log) "
+                     f"lower in {np.mean(e[both] < magsac[both]):4.2f}")
         print(f"{label:28s} {m:12s} success {np.mean(e < 2):5.2f}  median err "
               f"{np.median(e):8.3f} px  single {t_ms:7.3f} ms ({t_ms / cv_ms:5.2f}x cv RANSAC)"
               + extra, flush=True)
