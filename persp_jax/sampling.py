@@ -29,10 +29,10 @@ nearest, bilinear, bicubic): K weights for a window of K consecutive pixels.
   image; the weights come from the fractional part.
 
 The K × K taps of a point are K² gathers of one pixel's C values from the flat image, or K runs
-of K·C values (bicubic, and the derivative pass). `"fill"` is the zeros sample of the image with
-a channel of ones appended, whose value is the weight of the taps inside: the fill times the rest
-is added. Non-finite coordinates get zero weights. Cost: one pass over the output
-reading K² pixels per point, plus a copy of the image for bicubic, `"reflection"` and `"fill"`.
+of K·C values (bicubic, and the derivative pass). `"fill"` is the zeros sample of the image
+plus the fill times the weight of the taps outside it, from the two axes' (the weights are
+separable). Non-finite coordinates get zero weights. Cost: one pass over the output reading K²
+pixels per point, plus a copy of the image for bicubic and `"reflection"`.
 """
 
 from __future__ import annotations
@@ -222,7 +222,8 @@ def _reflect_coordinate(c: Array, size: int) -> tuple[Array, Array]:
     return jnp.where(mirrored, period - m, m), jnp.where(mirrored, -1.0, 1.0).astype(c.dtype)
 
 
-def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -> _Taps:
+def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool,
+               window: bool | None = None) -> _Taps:
     """The taps of the coordinates `c` along an axis of `size` pixels.
 
     Non-finite coordinates get zero weights (with zeros: a point far outside). The others are
@@ -234,7 +235,9 @@ def _axis_taps(c: Array, size: int, mode: str, padding: str, derivative: bool) -
     XLA:CPU from vectorising the sampling loop.
     """
     # windows of the image itself for nearest and bilinear with zeros and border: no image copy
-    window = padding in ("zeros", "border") and mode != "bicubic"
+    # (`window=False`: the taps themselves, wherever they are)
+    if window is None:
+        window = padding in ("zeros", "border") and mode != "bicubic"
     finite = jnp.isfinite(c)
     if padding == "reflection":
         c, slope = _reflect_coordinate(jnp.where(finite, c, 0.0), size)
@@ -319,6 +322,37 @@ def _interpolate(image: Array, x: Array, y: Array, mode: str, padding: str, deri
     # materialising the gathered taps for three separate loops
     value, dvdx, dvdy = jnp.stack([value, dvdx, dvdy])
     return value, dvdx, dvdy
+
+
+def _axis_outside(c: Array, size: int, mode: str, derivative: bool
+                  ) -> tuple[Array, Array | None]:
+    """The summed weight of the taps of `c` (`"zeros"`' taps) outside an axis of `size` pixels,
+    and its derivative w.r.t. `c` (from the right, as the taps'), or None: exactly 0 where every
+    tap is inside."""
+    taps = _axis_taps(c, size, mode, "zeros", derivative, window=False)
+    pixels = [taps.start - taps.pad + j for j in range(len(taps.weight))]
+    outside = [((p < 0) | (p >= size)).astype(c.dtype) for p in pixels]
+
+    def total(weights):
+        return functools.reduce(jnp.add, [o * w for o, w in zip(outside, weights, strict=True)])
+
+    return total(taps.weight), (total(taps.dweight) if derivative else None)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3, 4))
+def _outside_weight(x: Array, y: Array, height: int, width: int, mode: str) -> Array:
+    """The weight of the taps of `(x, y)` outside the image: `1 - (1 - o_x)(1 - o_y)` from the
+    two axes' (the weights are separable and sum to 1), exactly 0 where every tap is inside."""
+    ox, oy = _axis_outside(x, width, mode, False)[0], _axis_outside(y, height, mode, False)[0]
+    return ox + oy - ox * oy
+
+
+@_outside_weight.defjvp
+def _outside_weight_jvp(height, width, mode, primals, tangents):
+    (x, y), (t_x, t_y) = primals, tangents
+    ox, dox = _axis_outside(x, width, mode, True)
+    oy, doy = _axis_outside(y, height, mode, True)
+    return ox + oy - ox * oy, dox * (1 - oy) * t_x + doy * (1 - ox) * t_y
 
 
 def _combine(weights: list[Array], taps: list[Array]) -> Array:
@@ -473,17 +507,15 @@ def sample(
     image_finite = image_is_finite(img) if image_finite is None else _check_finite_flag(
         image_finite)
     if padding == "fill":
-        # The weight of the taps inside as one more channel: the zeros sample plus the fill
-        # times the weight outside, exact for any fill (a sample of `img - fill` loses the image
-        # under a large fill, and a NaN fill would reach every value).
-        ones = jnp.ones(img.shape[:-1] + (1,), dtype)
-        both = _sample_core(jnp.concatenate([img, ones], axis=-1), x, y, image_finite, mode,
-                            "zeros")
-        outside = 1.0 - both[..., -1:]
+        # The zeros sample plus the fill times the weight of the taps outside, exact for any
+        # fill (a sample of `img - fill` loses the image under a large fill, and a NaN fill would
+        # reach every value).
+        outside = _outside_weight(x, y, height, width, mode)[..., None]
         # a non-finite fill reaches the values that weigh it, with no derivative, as a pixel does
         usable = jnp.isfinite(fill)
-        values = both[..., :-1] + jnp.where(usable, jnp.where(usable, fill, 0.0) * outside,
-                                            jnp.where(outside != 0.0, fill, 0.0))
+        values = (_sample_core(img, x, y, image_finite, mode, "zeros")
+                  + jnp.where(usable, jnp.where(usable, fill, 0.0) * outside,
+                              jnp.where(outside != 0.0, fill, 0.0)))
     else:
         values = _sample_core(img, x, y, image_finite, mode, padding)
     return values.reshape(x.shape + channels).astype(out_dtype), valid

@@ -153,12 +153,19 @@ def test_any_fill_value_reaches_only_the_values_with_taps_outside(mode, fill):
     x, y = X.astype(np.float32), Y.astype(np.float32)
     values, _ = sample(image, x, y, mode=mode, padding="fill", fill_value=fill)
     zeros, _ = sample(image, x, y, mode=mode, padding="zeros")
-    ones, _ = sample(np.ones_like(image), x, y, mode=mode, padding="zeros")
-    outside = np.asarray(1.0 - ones[..., 0])
-    np.testing.assert_array_equal(values[outside == 0], zeros[outside == 0])
-    partly = outside != 0
-    expected = zeros[partly] + (fill * outside[partly, None] if np.isfinite(fill) else fill)
-    np.testing.assert_allclose(values[partly], expected, rtol=1e-6)
+    # the weight of the taps outside, in float64 at the same points: 0 exactly where every tap
+    # is inside (in float32, one minus the sum of all the weights would round away from 0)
+    ones, _ = sample(np.ones(IMAGE.shape[:2]), x.astype(np.float64), y.astype(np.float64),
+                     mode=mode, padding="zeros")
+    outside = np.asarray(1.0 - ones)
+    inside = np.abs(outside) < 1e-12
+    np.testing.assert_array_equal(values[inside], zeros[inside])
+    partly = ~inside
+    if np.isfinite(fill):  # float32 weights: good to a few 1e-7 of the fill
+        np.testing.assert_allclose(values[partly], zeros[partly] + fill * outside[partly, None],
+                                   rtol=1e-5, atol=4e-7 * abs(fill))
+    else:
+        np.testing.assert_array_equal(values[partly], fill)
 
     def loss(x, y):
         v = sample(image, x, y, mode=mode, padding="fill", fill_value=fill)[0]
