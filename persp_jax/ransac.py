@@ -110,7 +110,7 @@ _SIGMA_QUANTILE = 3.64
 _X_K = _SIGMA_QUANTILE**2 / 2
 _SIGMA_MAX_PER_THRESHOLD = 1.0
 # The final iterations' σ_max is at least this many times the inliers' estimated noise scale σ̂
-# per coordinate (`_noise_scale`), which is the median residual over this ratio (the median of the
+# per coordinate (`_final_scale`), which is the median residual over this ratio (the median of the
 # residual of 2-D Gaussian noise of unit scale, a Rayleigh variable).
 _SIGMA_MAX_PER_NOISE = 3.0
 _RAYLEIGH_MEDIAN = math.sqrt(2.0 * math.log(2.0))
