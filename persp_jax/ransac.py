@@ -459,8 +459,9 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     # the chosen model's local optimisation goes on to `refine_iterations` (the search ranked
     # the candidates after the first), at a σ_max no smaller than 3 times its inliers' noise
     rest = refine_iterations - search_iterations
-    final_scale = _final_scale(best_h, s_search, d_search, valid, scale)
+    final_scale = jnp.asarray(scale, src.dtype)  # unused without iterations after the search's
     if rest:
+        final_scale = _final_scale(best_h, s_search, d_search, valid, scale)
         best_h, best_weights = _refine(best_h, s_search, d_search, valid, final_scale, rest)
     # the final, differentiable estimate: the search's model of the chosen sample, whose
     # derivative is that of the same σ-consensus++ recomputed from the sample
