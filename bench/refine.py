@@ -52,10 +52,12 @@ OPTIONS = {"clean": {}, "noise": {}, "noise-polish": {"polish": True}, "illumina
            "occlusion": {"robust": "charbonnier"}}
 MARGIN = 40
 # The protocol on perspective templates (`bench_protocol`): data kinds, and the non-default
-# options printed beside the defaults for each (the defaults before 2026-12-17 first).
+# options printed beside the defaults for each (the loss before 2026-12-24, then the defaults
+# before 2026-12-17).
 PROTOCOL = ("clean", "noise", "intcut", "photo", "gamma", "occlusion")
 PROTOCOL_SIGMAS = (1, 2, 4, 8, 16)
 PROTOCOL_OPTIONS = {
+    "zncc": {"loss": "zncc"},
     "ssd+polish": {"loss": "ssd", "polish": True, "levels": 3},
     "polish": {"polish": True},
     "charbonnier 0.5": {"robust": "charbonnier", "robust_scale": 0.5},

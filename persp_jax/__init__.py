@@ -32,6 +32,7 @@ if TYPE_CHECKING:  # the public names; at run time each is imported on first use
     from .losses import AbstractRobust as AbstractRobust
     from .losses import Charbonnier as Charbonnier
     from .losses import Huber as Huber
+    from .losses import QuadraticZNCC as QuadraticZNCC
     from .losses import photometric_residuals as photometric_residuals
     from .pyramid import default_levels as default_levels
     from .pyramid import gaussian_pyramid as gaussian_pyramid
@@ -69,6 +70,7 @@ __all__ = [
     "Charbonnier",
     "Huber",
     "NormalEquationsLevenbergMarquardt",
+    "QuadraticZNCC",
     "RansacResult",
     "RefineResult",
     "adjugate",

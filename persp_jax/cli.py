@@ -832,8 +832,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p.add_argument("-o", "--output", default=".", metavar="DIR",
                        help="directory for NAME_rectified.png and NAME_overlay.png (default: .)")
         p.add_argument("--loss", choices=_choices("losses", "LOSSES"), default=None,
-                       help="photometric loss: ssd, the sum of squared differences, or zncc, "
-                       "zero-mean normalised cross-correlation, which ignores gain and bias "
+                       help="photometric loss: ssd, the sum of squared differences; zncc, "
+                       "zero-mean normalised cross-correlation, which ignores gain and bias; or "
+                       "quadratic_zncc, which also absorbs a tone curve (gamma) of the image "
                        f"(default: {_library_default('loss')})")
         p.add_argument("--robust", choices=[r for r in _choices("losses", "ROBUST") if r],
                        default=None, help="robust penalty on the residuals, for partly occluded "

@@ -21,13 +21,18 @@ the `max(·, 1)` keeps a template wholly outside finite (residuals 0).
 - `ZNCC()` (alias `"zncc"`): `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t`, weighted means and standard
   deviations per channel; then `loss = 2 (1 - ZNCC)`. Invariant to a gain and bias change of the
   image, as OpenCV's ECC criterion.
+- `QuadraticZNCC()` (alias `"quadratic_zncc"`, the refinement's default): the ZNCC of the
+  template against a standardised quadratic map of the image values, `e = f(u) - t'`, the map's
+  curvature fitted to the template by least squares (with a ridge); `loss = 2 (1 - ρ)` as ZNCC's.
+  Invariant to a gain and bias as ZNCC, and it absorbs a curved tone change (a gamma) that moves
+  ZNCC's optimum.
 - A robust kernel, `SSD(robust=Charbonnier(scale))` or `Huber(scale)` (aliases `"charbonnier"`,
   `"huber"` with `robust_scale`): `ψ` turns the squared error into a robust penalty `2ρ(e)`
   (`ψ(e) = sign(e) sqrt(2ρ(e))`), linear rather than quadratic beyond the scale `ε`, so occluded
   pixels pull far less; `ε` is in units of σ. Charbonnier, `ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`, is
   smooth everywhere; Huber is `e²/2` inside `ε`, `ε(|e| - ε/2)` outside.
 
-Each residual of `SSD` and `ZNCC` depends on its own pixel's value and validity, besides a few
+Each residual of the built-in losses depends on its own pixel's value and validity, besides a few
 sums over all pixels (`statistics`): the refinement forms their Jacobian in closed form from that
 structure. Any other `AbstractLoss` (your own) is differentiated by forward-mode autodiff, one
 tangent per corner coordinate.
@@ -51,9 +56,9 @@ from ._checks import check_pixel_arrays, check_real
 from ._xla import before_reduction
 
 __all__ = ["LOSSES", "ROBUST", "SSD", "ZNCC", "AbstractLoss", "AbstractRobust", "Charbonnier",
-           "Huber", "as_loss", "photometric_residuals", "template_statistics"]
+           "Huber", "QuadraticZNCC", "as_loss", "photometric_residuals", "template_statistics"]
 
-LossName = Literal["ssd", "zncc"]
+LossName = Literal["ssd", "zncc", "quadratic_zncc"]
 RobustName = Literal["charbonnier", "huber"]
 LOSSES: tuple[str, ...] = get_args(LossName)
 ROBUST: tuple[str | None, ...] = (None, *get_args(RobustName))
@@ -140,9 +145,9 @@ class AbstractLoss(eqx.Module):
       losses do).
 
     It must be differentiable (finite derivatives) in `warped` and `valid`. The refinement
-    differentiates it by forward-mode autodiff, one tangent per corner coordinate; `SSD` and
-    `ZNCC` keep a closed-form Jacobian. Fields that are JAX arrays are traced; other fields
-    (Python numbers) are compile-time constants.
+    differentiates it by forward-mode autodiff, one tangent per corner coordinate; `SSD`,
+    `ZNCC` and `QuadraticZNCC` keep a closed-form Jacobian. Fields that are JAX arrays are
+    traced; other fields (Python numbers) are compile-time constants.
 
     Example: a loss on the image gradients' orientation, blind to contrast and its sign (a
     gradient-orientation loss):
@@ -181,35 +186,56 @@ class AbstractLoss(eqx.Module):
     ) -> Float[Array, " M"]:
         """The residuals `r` (1-D), `Σ r² = max(Σ mask², 1) · loss`."""
 
+    def coarse_loss(self) -> AbstractLoss:
+        """The loss `refine_corners` solves the coarser pyramid levels with (every level but the
+        finest, whose only job is to bring the corners into the next level's basin): this loss
+        itself, unless a subclass says otherwise (`QuadraticZNCC`: its ZNCC)."""
+        return self
+
 
 # How many of the values (evenly strided) give the constant shift and scale of their moments.
 _SHIFT_SAMPLES = 256
 
 
-def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike) -> tuple[Array, Array]:
-    """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`.
+def _shift_and_scale(values: Array) -> tuple[Array, Array]:
+    """Per channel, a constant `shift` and power-of-two `scale` for values `(N, C)`, so that the
+    moments of `(values - shift) / scale` neither cancel nor overflow in float32.
 
-    From the moments of `(values - shift) / scale`, which are independent sums that XLA fuses
-    into one pass over the pixels: `shift` the mean of a strided subset of the values (so that
-    an offset, `image + 1000`, does not cancel the variance away), `scale` the power of two
-    nearest their largest deviation from it (squares of values near 1e20, or 1e-25, would
-    overflow or underflow float32). Both are constants to the derivatives (the moments do not
-    depend on them); powers of two keep the scaling exact.
+    `shift` is the mean of a strided subset of the values (so that an offset, `image + 1000`,
+    does not cancel the variance away), `scale` the power of two nearest their largest deviation
+    from it (squares of values near 1e20, or 1e-25, would overflow or underflow float32). Both
+    are constants to the derivatives (the moments do not depend on them); powers of two keep the
+    scaling exact.
     """
-    values = jnp.asarray(values)
     subset = jax.lax.stop_gradient(values[::max(1, values.shape[0] // _SHIFT_SAMPLES)])
     shift = jnp.mean(subset, axis=0)
     largest = jnp.max(jnp.abs(subset - shift), axis=0)
     # (a flat subset, or one that overflows: no scaling)
     usable = (largest > 0) & jnp.isfinite(largest)
-    scale = jnp.exp2(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))))
+    return shift, jnp.exp2(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))))
+
+
+def _variance_floor(mean_square: Array, shift: Array, scale: Array) -> Array:
+    """The least variance of values whose scaled second moment about `shift` is `mean_square`
+    (`_STD_REL_FLOOR`, `_STD_ABS_FLOOR`), in the scaled units of `_shift_and_scale`."""
+    return (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift / scale))
+            + jnp.square(_STD_ABS_FLOOR / scale))
+
+
+def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike) -> tuple[Array, Array]:
+    """Weighted mean and standard deviation per channel: values `(N, C)`, weights `(N,)`.
+
+    From the moments of `(values - shift) / scale` (`_shift_and_scale`), which are independent
+    sums that XLA fuses into one pass over the pixels.
+    """
+    values = jnp.asarray(values)
+    shift, scale = _shift_and_scale(values)
     centred = (values - shift) / scale
     mean = jnp.sum(before_reduction(w2[:, None] * centred), axis=0) / total
     mean_square = jnp.sum(before_reduction(w2[:, None] * jnp.square(centred)), axis=0) / total
     var = jnp.maximum(mean_square - jnp.square(mean), 0.0)
-    floor = (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift / scale))
-             + jnp.square(_STD_ABS_FLOOR / scale))
-    return mean * scale + shift, jnp.sqrt(var + floor) * scale
+    return (mean * scale + shift,
+            jnp.sqrt(var + _variance_floor(mean_square, shift, scale)) * scale)
 
 
 def template_statistics(template: Real[ArrayLike, "N C"] | Sequence,
@@ -227,7 +253,7 @@ def template_statistics(template: Real[ArrayLike, "N C"] | Sequence,
 class PixelLoss(AbstractLoss):
     """A loss whose residual `(i, c)` depends on `warped[i, c]` and `valid[i]` only, besides a few
     sums over all pixels (`statistics`) and the template's own (`template_statistics`): the
-    structure the refinement's closed-form Jacobian relies on. Base of `SSD` and `ZNCC`.
+    structure the refinement's closed-form Jacobian relies on. Base of the built-in losses.
 
     `robust`: `None` or an `AbstractRobust` applied to the errors. `uses_values`: whether
     `statistics` depend on the warped values (not only on the validity).
@@ -329,7 +355,89 @@ class ZNCC(PixelLoss):
         return (warped - v_mean) / v_std - (template - t_mean) / t_std
 
 
-_LOSSES = {"ssd": SSD, "zncc": ZNCC}
+class QuadraticZNCC(PixelLoss):
+    """ZNCC against a quadratic intensity map of the image: `e = f(u) - t'`, where
+    `t' = (t - μ_t)/σ_t` is the standardised template, `u = (v - μ_v)/σ_v` the standardised
+    image values, and `f(u) = (u + c·q) / sqrt(1 + c² E[q²])` the standardised quadratic map, with
+    `q = u² - 1 - skew·u` the part of `u²` that `1` and `u` do not explain (per channel, weighted
+    means). So `loss = 2 (1 - ρ)`, `ρ` the correlation of the template with `f(u)`: the ZNCC's
+    loss, against a map that also bends.
+
+    ZNCC absorbs a gain and bias of the image; this also absorbs a curved monotone intensity
+    change (a camera's tone curve, a gamma, a different exposure of a non-linear sensor), under
+    which the ZNCC's optimum moves by a fraction of a pixel or more. Invariant to a gain and bias
+    of either image, as ZNCC; like it, and unlike a free fit of the template by a quadratic, it
+    counts a negative of the template as the worst match, not as a perfect one (a shift by half
+    a period of a stripe or a checkerboard is no match).
+
+    `c = E[t'q] / (E[q²] + ridge)`, the ridge-regularised least-squares coefficient of `q` in the
+    template. `ridge` (default 0.1, against `E[q²] = 2` for Gaussian values) keeps it stable where
+    the image's values take two levels (a printed marker, a page of text: there `q` vanishes and
+    the loss is the ZNCC's). `robust`: `None` or an `AbstractRobust`, as `ZNCC`. In
+    `refine_corners` the coarser pyramid levels are solved with the ZNCC (`coarse_loss`).
+    """
+
+    uses_values: ClassVar[bool] = True
+    ridge: float = eqx.field(default=0.1, static=True)
+
+    def __check_init__(self):
+        if not (isinstance(self.ridge, (int, float)) and np.isfinite(self.ridge)
+                and self.ridge > 0):
+            raise ValueError(f"`ridge` of QuadraticZNCC must be a positive finite number, got "
+                             f"{self.ridge!r}")
+
+    def coarse_loss(self) -> ZNCC:
+        """`ZNCC(robust=self.robust)`: on a coarse, blurred pyramid level a map that bends also
+        fits some wrong alignments, and starts far off (beyond ~16 px for a 128-px template)
+        then end in a wrong basin more often than with the straight map; the finest level, where
+        the corners are fixed, uses the quadratic map."""
+        return ZNCC(robust=self.robust)
+
+    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
+        """Weight inside the image `()`, then the warped values' weighted mean and standard
+        deviation, the template's, and the coefficients of `u` and `u² - 1` in `f(u)` `(C,)`
+        each."""
+        w2, inside = _inside(mask, valid)
+        t_shift, t_scale = _shift_and_scale(template)
+        v_shift, v_scale = _shift_and_scale(warped)
+        # raw moments of the shifted and scaled values: one pass over the pixels, where moments
+        # about the weighted means would need a second one
+        s, x = (template - t_shift) / t_scale, (warped - v_shift) / v_scale
+        x2 = jnp.square(x)
+
+        def mean(a):
+            return jnp.sum(before_reduction(w2[:, None] * a), axis=0) / inside
+
+        ex, ex2, ex3, ex4 = mean(x), mean(x2), mean(x2 * x), mean(jnp.square(x2))
+        es, es2, esx, esx2 = mean(s), mean(jnp.square(s)), mean(s * x), mean(s * x2)
+        central2 = jnp.maximum(ex2 - jnp.square(ex), 0.0)
+        var = central2 + _variance_floor(ex2, v_shift, v_scale)
+        t_var = (jnp.maximum(es2 - jnp.square(es), 0.0)
+                 + _variance_floor(es2, t_shift, t_scale))
+        std, t_std = jnp.sqrt(var), jnp.sqrt(t_var)
+        skew = (ex3 - 3.0 * ex * ex2 + 2.0 * ex ** 3) / (var * std)
+        kurtosis = (ex4 - 4.0 * ex * ex3 + 6.0 * jnp.square(ex) * ex2 - 3.0 * ex ** 4) / var ** 2
+        corr = (esx - es * ex) / (t_std * std)  # E[t'u], the ZNCC
+        # E[t'u²] = E[(s - E s)(x - E x)²] / (σ_s σ_x²)
+        by_square = (esx2 - 2.0 * ex * esx + jnp.square(ex) * es - es * central2) / (t_std * var)
+        # E[q²] >= 0 (Cauchy–Schwarz) up to rounding
+        q_var = jnp.maximum(kurtosis - 1.0 - jnp.square(skew), 0.0)
+        c = (by_square - skew * corr) / (q_var + self.ridge)
+        # u + c·q = (1 - c·skew)·u + c·(u² - 1), of variance 1 + c² E[q²] (u and q uncorrelated)
+        norm = jax.lax.rsqrt(1.0 + jnp.square(c) * q_var)
+        return (inside, ex * v_scale + v_shift, std * v_scale, es * t_scale + t_shift,
+                t_std * t_scale, (1.0 - c * skew) * norm, c * norm)
+
+    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
+               ) -> Float[Array, "N C"]:
+        v_mean, v_std, t_mean, t_std, b, c = statistics[1:]
+        u = (warped - v_mean) / v_std
+        return b * u + c * (jnp.square(u) - 1.0) - (template - t_mean) / t_std
+
+
+_LOSSES = {"ssd": SSD, "zncc": ZNCC, "quadratic_zncc": QuadraticZNCC}
 
 
 def _choices(names: tuple, kind: str) -> str:
@@ -350,7 +458,8 @@ def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | Non
     """The loss object that `loss`, `robust` and `robust_scale` name.
 
     **Arguments:**
-    - `loss`: `"ssd"`, `"zncc"` (aliases of `SSD()`, `ZNCC()`) or an `AbstractLoss` instance.
+    - `loss`: `"ssd"`, `"zncc"`, `"quadratic_zncc"` (aliases of `SSD()`, `ZNCC()`,
+      `QuadraticZNCC()`) or an `AbstractLoss` instance.
     - `robust`: `None`, `"charbonnier"`, `"huber"` (aliases of `Charbonnier(robust_scale)`,
       `Huber(robust_scale)`) or an `AbstractRobust` instance: the robust kernel of a built-in loss
       (a loss of your own applies its own).
@@ -372,7 +481,8 @@ def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | Non
     if kernel is None:
         return loss
     if not isinstance(loss, PixelLoss):
-        raise ValueError(f"`robust` applies to the built-in losses (SSD, ZNCC); the loss "
+        raise ValueError(f"`robust` applies to the built-in losses (SSD, ZNCC, QuadraticZNCC); "
+                         f"the loss "
                          f"{type(loss).__name__} must apply its own robust kernel, got "
                          f"robust={robust!r}")
     if loss.robust is not None:
@@ -401,9 +511,9 @@ def photometric_residuals(
     - `valid`: the samples' validity in `[0, 1]` (0 outside the image), the mask's shape.
     Weights outside `[0, 1]` are clipped to it (a 0/255 mask reads as 0/1), non-finite ones
     count as 0.
-    - `loss`: `"ssd"`, `"zncc"` or an `AbstractLoss`; `robust`: `None`, `"charbonnier"`,
-      `"huber"` or an `AbstractRobust`; `robust_scale`: the scale of a kernel named by a string,
-      in template standard deviations.
+    - `loss`: `"ssd"`, `"zncc"`, `"quadratic_zncc"` or an `AbstractLoss`; `robust`: `None`,
+      `"charbonnier"`, `"huber"` or an `AbstractRobust`; `robust_scale`: the scale of a kernel
+      named by a string, in template standard deviations.
 
     **Returns:** residuals, 1-D: for the built-in losses shape `(N·C,)`, pixel-major. Finite for
     any finite input, including all-zero weights (residuals 0) and flat patches.

@@ -313,7 +313,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     def problem(stage):
         """The residual and data of one level's solve."""
         level, t, img, m, blur_grid = stage
-        residual = LevelResidual(level, height, width, options.loss, blur_grid)
+        loss = options.loss if level == 0 else options.loss.coarse_loss()
+        residual = LevelResidual(level, height, width, loss, blur_grid)
         data = level_data(
             template=t.reshape(-1, channels),
             mask=m.reshape(-1),
@@ -425,7 +426,7 @@ def refine_corners(
     corners: Real[ArrayLike, "4 2"] | Sequence,
     *,
     mask: Shaped[ArrayLike, "h w"] | Sequence | None = None,
-    loss: LossName | AbstractLoss = "zncc",
+    loss: LossName | AbstractLoss = "quadratic_zncc",
     robust: RobustName | AbstractRobust | None = None,
     robust_scale: float | Real[ArrayLike, ""] = 0.02,
     levels: SupportsIndex | None = None,
@@ -454,13 +455,19 @@ def refine_corners(
     - `corners`: `(4, 2)` initial corners in image pixels, TL, TR, BR, BL, as `(x, y)`.
     - `mask`: optional `(h, w)` template weights in `[0, 1]` (0 = ignore the pixel); values
       outside are clipped to it (a 0/255 mask reads as 0/1), NaN counts as 0.
-    - `loss`: `"zncc"` (the default: zero-mean normalised, which ignores a gain and bias of the
-      image, as OpenCV's ECC) or `"ssd"` (plain differences: only for images of the very same
-      exposure), aliases of `ZNCC()` and `SSD()`, or any `AbstractLoss` (a loss of your own is
+    - `loss`: `"quadratic_zncc"` (the default: the ZNCC against a quadratic intensity map of the
+      image, which ignores a gain and bias and absorbs a curved tone change), `"zncc"`
+      (zero-mean normalised, which ignores a gain and bias of the image, as OpenCV's ECC) or
+      `"ssd"` (plain differences: only for images of the very same exposure), aliases of
+      `QuadraticZNCC()`, `ZNCC()` and `SSD()`, or any `AbstractLoss` (a loss of your own is
       differentiated by forward-mode autodiff; the built-in ones have a closed-form Jacobian).
-      ZNCC is the default because real photographs of the same scene differ in exposure, gamma
-      and compression: there SSD's optimum moves (or it fails), ZNCC's does not, and on images
-      that do agree ZNCC finds the same corners. `robust`: `None`, `"charbonnier"` or `"huber"`
+      `QuadraticZNCC` is the default because real photographs of the same scene differ in
+      exposure, tone curve (gamma) and compression: under a gain and bias ZNCC's optimum does
+      not move (SSD's does, or it fails), but under a gamma of the image it moves by a fraction
+      of a pixel and some far starts fail, where the quadratic map's stays close; on images that
+      differ by a gain and bias alone both find the same corners, and where the image takes
+      two intensity levels (a printed marker) it is the ZNCC. It costs a few more sums per
+      evaluation than `"zncc"`. `robust`: `None`, `"charbonnier"` or `"huber"`
       (for occlusion; aliases of `Charbonnier(robust_scale)`, `Huber(robust_scale)`), or an
       `AbstractRobust`, for the built-in losses; `robust_scale`: the scale of a kernel named by
       a string (see `losses.py`).

@@ -42,6 +42,66 @@ def test_zncc_ignores_gain_and_bias():
     assert loss(T, V, loss="zncc") == pytest.approx(2 * (1 - zncc), rel=1e-9)
 
 
+def quadratic_zncc_reference(t, v, w2, ridge=0.1):
+    """float64 NumPy: the mean over the channels of `E[(f(u) - t')²]`, `f(u)` the standardised
+    `u + c·q` (`q` the part of `u²` that `1` and `u` do not explain, `c` its ridge-regularised
+    least-squares coefficient in the standardised template `t'`), from the definitions."""
+    t, v, w2 = (np.asarray(a, np.float64) for a in (t, v, w2))
+    p = w2 / w2.sum()
+
+    def standard(a):
+        a = a - p @ a
+        return a / np.sqrt(p @ a ** 2)
+
+    losses = []
+    for ch in range(t.shape[1]):
+        tp, u = standard(t[:, ch]), standard(v[:, ch])
+        q = u ** 2 - 1 - (p @ u ** 3) * u
+        c = (p @ (tp * q)) / (p @ q ** 2 + ridge)
+        losses.append(p @ (standard(u + c * q) - tp) ** 2)
+    return float(np.mean(losses))
+
+
+def test_quadratic_zncc_known_value():
+    w2 = np.linspace(0.1, 1.0, 200)
+    got = loss(T, V, mask=jnp.sqrt(jnp.asarray(w2)), loss="quadratic_zncc")
+    assert got == pytest.approx(quadratic_zncc_reference(T, V, w2), rel=1e-9)
+    # a ridge of its own
+    got = float(jnp.sum(jnp.square(photometric_residuals(
+        T, V, ONES, ONES, loss=pj.QuadraticZNCC(ridge=2.0)))) / 200)
+    assert got == pytest.approx(quadratic_zncc_reference(T, V, np.ones(200), 2.0), rel=1e-9)
+
+
+def test_quadratic_zncc_absorbs_a_tone_curve_and_ignores_gain_and_bias():
+    # a gamma of the image: most of what ZNCC counts as error is explained by the quadratic
+    gamma = T ** 0.5
+    assert loss(T, gamma, loss="quadratic_zncc") < 0.05 * loss(T, gamma, loss="zncc")
+    for t, v in [(T, 1.3 * V + 0.1), (2.0 * T - 0.5, V)]:
+        assert loss(t, v, loss="quadratic_zncc") == pytest.approx(
+            loss(T, V, loss="quadratic_zncc"), rel=1e-9)
+    assert loss(T, 1.3 * T + 0.1, loss="quadratic_zncc") == pytest.approx(0.0, abs=1e-12)
+
+
+def test_coarse_levels_are_solved_with_the_zncc_of_a_quadratic_zncc():
+    assert pj.QuadraticZNCC().coarse_loss() == pj.ZNCC()
+    assert (pj.QuadraticZNCC(robust=pj.Huber(0.5)).coarse_loss()
+            == pj.ZNCC(robust=pj.Huber(0.5)))
+    for own in (pj.SSD(), pj.ZNCC(robust=pj.Charbonnier(0.1)), Orientation()):
+        assert own.coarse_loss() is own
+
+
+def test_quadratic_zncc_is_zncc_where_there_is_no_curve_to_fit():
+    # where the image takes two values, u² is a function of u: no quadratic part to fit, and the
+    # ridge keeps the fit finite; the loss is the ZNCC's. A negative of the template stays the
+    # worst match (a free quadratic fit would count it as a perfect one)
+    v = jnp.asarray((rng.random((200, 2)) > 0.5).astype(np.float64))
+    assert loss(T, v, loss="quadratic_zncc") == pytest.approx(loss(T, v, loss="zncc"), rel=1e-9)
+    g = jax.grad(lambda v: jnp.sum(jnp.square(photometric_residuals(
+        T, v, ONES, ONES, loss="quadratic_zncc"))))(v)
+    assert np.all(np.isfinite(np.asarray(g)))
+    assert loss(T, 0.9 - 0.5 * T, loss="quadratic_zncc") == pytest.approx(4.0, rel=1e-9)
+
+
 @pytest.mark.parametrize("offset", [0.0, 1e3, 1e4])
 @pytest.mark.parametrize("scale", [1e-8, 1e-5, 1.0, 255.0, 1e19, 1e20])
 def test_float32_statistics_keep_their_precision_at_any_offset_and_scale(offset, scale):
@@ -50,9 +110,10 @@ def test_float32_statistics_keep_their_precision_at_any_offset_and_scale(offset,
     # precision
     t32, v32 = np.asarray(T, np.float32), np.asarray(V, np.float32)
     image = t32 * np.float32(scale) + np.float32(offset * scale)
-    assert loss(t32, image, loss="zncc") < 1e-4
-    assert loss(t32, v32 * np.float32(scale) + np.float32(offset * scale),
-                loss="zncc") == pytest.approx(loss(t32, v32, loss="zncc"), rel=1e-3)
+    for kind in ("zncc", "quadratic_zncc"):
+        assert loss(t32, image, loss=kind) < 1e-4
+        assert loss(t32, v32 * np.float32(scale) + np.float32(offset * scale),
+                    loss=kind) == pytest.approx(loss(t32, v32, loss=kind), rel=1e-3)
     if offset == 0.0:
         assert loss(t32 * np.float32(scale), v32 * np.float32(scale)) == pytest.approx(
             loss(t32, v32), rel=1e-4)
@@ -83,7 +144,7 @@ def test_weights_exclude_pixels_and_normalise():
         np.mean(((np.asarray(V)[100:] - np.asarray(T)[100:]) / np.asarray(T).std(0)) ** 2))
 
 
-@pytest.mark.parametrize("kind", ["ssd", "zncc"])
+@pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])
 def test_nothing_inside_is_finite(kind):
     zero = jnp.zeros(200)
 
@@ -108,7 +169,8 @@ def test_bad_choice():
 
 
 @pytest.mark.parametrize("kind,robust", [("ssd", None), ("zncc", None), ("ssd", "charbonnier"),
-                                         ("ssd", "huber")])
+                                         ("ssd", "huber"), ("quadratic_zncc", None),
+                                         ("quadratic_zncc", "huber")])
 def test_gradients_check_grads(kind, robust):
     from jax.test_util import check_grads
 
@@ -124,7 +186,7 @@ def test_gradients_check_grads(kind, robust):
     check_grads(f, (v, valid), order=1, modes=("fwd", "rev"), eps=1e-6)
 
 
-@pytest.mark.parametrize("kind", ["ssd", "zncc"])
+@pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])
 def test_gradients_wrt_template_and_mask(kind):
     # through `template_statistics` (the SSD's unit, the template's own weight) as well
     from jax.test_util import check_grads
@@ -164,6 +226,7 @@ class Orientation(pj.AbstractLoss):
 
 def test_strings_are_aliases_of_the_loss_objects():
     assert as_loss("ssd") == pj.SSD() and as_loss("zncc") == pj.ZNCC()
+    assert as_loss("quadratic_zncc") == pj.QuadraticZNCC()
     assert as_loss("ssd", "charbonnier") == pj.SSD(robust=pj.Charbonnier(0.02))
     assert as_loss("zncc", "huber", 0.5) == pj.ZNCC(robust=pj.Huber(0.5))
     assert as_loss(pj.ZNCC(), pj.Huber(0.3)) == pj.ZNCC(robust=pj.Huber(0.3))
@@ -176,7 +239,8 @@ def test_strings_are_aliases_of_the_loss_objects():
             photometric_residuals(T, V, ONES, ONES, loss=obj))
 
 
-@pytest.mark.parametrize("loss", [pj.SSD(), pj.ZNCC(robust=pj.Charbonnier(0.1))])
+@pytest.mark.parametrize("loss", [pj.SSD(), pj.ZNCC(robust=pj.Charbonnier(0.1)),
+                                  pj.QuadraticZNCC()])
 def test_builtin_losses_ignore_the_pixel_layout(loss):
     mask, valid = jnp.linspace(0.2, 1.0, 200), jnp.linspace(1.0, 0.5, 200)
     flat = photometric_residuals(T, V, mask, valid, loss=loss)
@@ -198,7 +262,8 @@ def test_custom_loss_through_photometric_residuals():
 
 
 def test_bad_loss_objects():
-    with pytest.raises(ValueError, match=r"`loss` must be one of \('ssd', 'zncc'\)"):
+    with pytest.raises(ValueError,
+                       match=r"`loss` must be one of \('ssd', 'zncc', 'quadratic_zncc'\)"):
         as_loss("l1")
     # (TypeErrors: under runtime type checking the annotation's, naming the argument)
     with pytest.raises(TypeError, match="loss"):
@@ -215,6 +280,9 @@ def test_bad_loss_objects():
         as_loss(pj.SSD(robust=pj.Huber()), "charbonnier")
     with pytest.raises(ValueError, match="`scale` of Charbonnier"):
         pj.Charbonnier(-1.0)
+    for ridge in (0.0, -1.0, float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="`ridge` of QuadraticZNCC"):
+            pj.QuadraticZNCC(ridge=ridge)
     with pytest.raises(TypeError, match="robust"):
         pj.SSD(robust="huber")
     with pytest.raises(TypeError, match="abstract"):

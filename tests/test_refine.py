@@ -81,11 +81,12 @@ def test_converges_float64():
 def test_illumination_with_normalised_loss():
     lit = 1.3 * IMAGE + np.float32(0.1)
     c0 = starts(1, 3.0, seed=2)[0]
-    zncc = refine_corners(TEMPLATE, lit, c0)  # the default loss
     ssd = refine_corners(TEMPLATE, lit, c0, loss="ssd")
-    assert bool(zncc.success)
-    assert corner_error(zncc.corners) < 0.02
-    assert corner_error(zncc.corners) < corner_error(ssd.corners)
+    for loss in ("quadratic_zncc", "zncc"):  # the default, and the plain ZNCC
+        normalised = refine_corners(TEMPLATE, lit, c0, loss=loss)
+        assert bool(normalised.success)
+        assert corner_error(normalised.corners) < 0.02
+        assert corner_error(normalised.corners) < corner_error(ssd.corners)
 
 
 def test_occlusion_with_robust_loss():
@@ -218,6 +219,24 @@ def test_defaults_find_a_perspective_template_under_gain_and_jpeg():
     assert corner_error(start, quad) > 2.0
     assert bool(r.success)
     assert corner_error(r.corners, quad) < 0.1
+
+
+def test_defaults_find_a_perspective_template_under_a_tone_curve():
+    # a second exposure through another tone curve (a gamma of 0.6, then a gain): ZNCC absorbs
+    # only the gain, and its optimum moves (here ~0.46 px); the default's quadratic intensity
+    # map absorbs most of the curve
+    from persp_jax import rectify
+
+    quad = TRUE + np.array([[3.0, -2.0], [-4.0, 3.0], [2.0, 3.0], [-3.0, -4.0]], np.float32)
+    template = rectify(IMAGE, quad, (S, S))
+    image = np.float32(0.9) * IMAGE ** np.float32(0.6)
+    start = quad + np.random.default_rng(2).normal(0.0, 3.0, (4, 2)).astype(np.float32)
+    r = refine_corners(template, image, start)
+    zncc = refine_corners(template, image, start, loss="zncc")
+    assert corner_error(start, quad) > 2.0
+    assert bool(r.success) and bool(zncc.success)
+    assert corner_error(r.corners, quad) < 0.15
+    assert corner_error(r.corners, quad) < 0.3 * corner_error(zncc.corners, quad)
 
 
 def test_wide_basin_finds_far_starts():

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from persp_jax._residuals import LevelResidual, level_data
-from persp_jax.losses import SSD, ZNCC, AbstractLoss, Charbonnier, as_loss
+from persp_jax.losses import SSD, ZNCC, AbstractLoss, Charbonnier, QuadraticZNCC, as_loss
 from persp_jax.pyramid import blur
 from persp_jax.refine import _level_grid
 from persp_jax.sampling import sample
@@ -37,7 +37,8 @@ PARTLY_OUTSIDE = INSIDE + jnp.asarray([20.0, 3.0])
 
 @pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
 @pytest.mark.parametrize("loss, robust", [("ssd", None), ("ssd", "huber"), ("zncc", None),
-                                          ("zncc", "charbonnier")])
+                                          ("zncc", "charbonnier"), ("quadratic_zncc", None),
+                                          ("quadratic_zncc", "huber")])
 def test_jacobian_matches_autodiff(loss, robust, blur_grid):
     residual = LevelResidual(0, S, S, as_loss(loss, robust), blur_grid)
     ours = jax.jit(residual.value_and_jacobian)
@@ -55,7 +56,7 @@ def test_jacobian_matches_autodiff(loss, robust, blur_grid):
                                    atol=1e-12)
 
 
-@pytest.mark.parametrize("loss", ["ssd", "zncc"])
+@pytest.mark.parametrize("loss", ["ssd", "zncc", "quadratic_zncc"])
 def test_normal_equations_are_the_jacobians_and_only_formed_where_needed(loss):
     residual = LevelResidual(0, S, S, as_loss(loss))
     for corners in (INSIDE, PARTLY_OUTSIDE):
@@ -156,7 +157,8 @@ class Census(AbstractLoss):
 
 
 @pytest.mark.parametrize("blur_grid", [None, (S, S)], ids=["unblurred", "blurred"])
-@pytest.mark.parametrize("loss", [SSD(), ZNCC(robust=Charbonnier(0.5))], ids=["ssd", "zncc"])
+@pytest.mark.parametrize("loss", [SSD(), ZNCC(robust=Charbonnier(0.5)), QuadraticZNCC()],
+                         ids=["ssd", "zncc", "quadratic_zncc"])
 def test_builtin_fast_path_matches_the_generic_path(loss, blur_grid):
     fast = LevelResidual(0, S, S, loss, blur_grid)
     generic = LevelResidual(0, S, S, Delegating(loss), blur_grid)
