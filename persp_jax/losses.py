@@ -197,19 +197,25 @@ class AbstractLoss(eqx.Module):
 _SHIFT_SAMPLES = 256
 
 
-def _shift_and_scale(values: Array) -> tuple[Array, Array]:
-    """Per channel, a constant `shift` and power-of-two `scale` for values `(N, C)`, so that the
-    moments of `(values - shift) / scale` neither cancel nor overflow in float32.
+def _shift_and_scale(values: Array, weights: Array) -> tuple[Array, Array]:
+    """Per channel, a constant `shift` and power-of-two `scale` for values `(N, C)` weighted by
+    `weights` `(N,)`, so that their weighted moments about `shift`, in units of `scale`, neither
+    cancel nor overflow in float32.
 
-    `shift` is the mean of a strided subset of the values (so that an offset, `image + 1000`,
-    does not cancel the variance away), `scale` the power of two nearest their largest deviation
-    from it (squares of values near 1e20, or 1e-25, would overflow or underflow float32). Both
-    are constants to the derivatives (the moments do not depend on them); powers of two keep the
-    scaling exact.
+    `shift` is the weighted mean of a strided subset of the values (an offset, `image + 1000`,
+    or values whose weighted part sits far from the rest, as a template partly outside the
+    image, would otherwise cancel the variance away; where the subset weighs nothing, its plain
+    mean), `scale` the power of two nearest their largest deviation from it (squares of values
+    near 1e20, or 1e-25, would overflow or underflow float32). Both are constants to the
+    derivatives (the moments do not depend on them); powers of two keep the scaling exact.
     """
-    subset = jax.lax.stop_gradient(values[::max(1, values.shape[0] // _SHIFT_SAMPLES)])
-    shift = jnp.mean(subset, axis=0)
-    largest = jnp.max(jnp.abs(subset - shift), axis=0)
+    stride = max(1, values.shape[0] // _SHIFT_SAMPLES)
+    subset = jax.lax.stop_gradient(values[::stride])
+    w = jax.lax.stop_gradient(weights[::stride])[:, None]
+    w = jnp.where(jnp.sum(w) > 0, w, 1.0)
+    counted = w > 0
+    shift = jnp.sum(jnp.where(counted, w * subset, 0.0), axis=0) / jnp.sum(w)
+    largest = jnp.max(jnp.where(counted, jnp.abs(subset - shift), 0.0), axis=0)
     # (a flat subset, or one that overflows: no scaling)
     usable = (largest > 0) & jnp.isfinite(largest)
     return shift, jnp.exp2(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))))
@@ -229,7 +235,7 @@ def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike) -> tuple
     sums that XLA fuses into one pass over the pixels.
     """
     values = jnp.asarray(values)
-    shift, scale = _shift_and_scale(values)
+    shift, scale = _shift_and_scale(values, w2)
     centred = (values - shift) / scale
     mean = jnp.sum(before_reduction(w2[:, None] * centred), axis=0) / total
     mean_square = jnp.sum(before_reduction(w2[:, None] * jnp.square(centred)), axis=0) / total
@@ -399,8 +405,8 @@ class QuadraticZNCC(PixelLoss):
         deviation, the template's, and the coefficients of `u` and `u² - 1` in `f(u)` `(C,)`
         each."""
         w2, inside = _inside(mask, valid)
-        t_shift, t_scale = _shift_and_scale(template)
-        v_shift, v_scale = _shift_and_scale(warped)
+        t_shift, t_scale = _shift_and_scale(template, w2)
+        v_shift, v_scale = _shift_and_scale(warped, w2)
         # raw moments of the shifted and scaled values: one pass over the pixels, where moments
         # about the weighted means would need a second one
         s, x = (template - t_shift) / t_scale, (warped - v_shift) / v_scale
@@ -423,7 +429,10 @@ class QuadraticZNCC(PixelLoss):
         by_square = (esx2 - 2.0 * ex * esx + jnp.square(ex) * es - es * central2) / (t_std * var)
         # E[q²] >= 0 (Cauchy–Schwarz) up to rounding
         q_var = jnp.maximum(kurtosis - 1.0 - jnp.square(skew), 0.0)
-        c = (by_square - skew * corr) / (q_var + self.ridge)
+        # |E[t'q]| <= sqrt(E[q²]), so |c| <= max over x of x / (x² + ridge): held there against
+        # rounding (a nearly flat image's higher moments are mostly rounding)
+        bound = 0.5 / np.sqrt(self.ridge)
+        c = jnp.clip((by_square - skew * corr) / (q_var + self.ridge), -bound, bound)
         # u + c·q = (1 - c·skew)·u + c·(u² - 1), of variance 1 + c² E[q²] (u and q uncorrelated)
         norm = jax.lax.rsqrt(1.0 + jnp.square(c) * q_var)
         return (inside, ex * v_scale + v_shift, std * v_scale, es * t_scale + t_shift,

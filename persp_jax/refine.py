@@ -464,13 +464,16 @@ def refine_corners(
       `QuadraticZNCC` is the default because real photographs of the same scene differ in
       exposure, tone curve (gamma) and compression: under a gain and bias ZNCC's optimum does
       not move (SSD's does, or it fails), but under a gamma of the image it moves by a fraction
-      of a pixel and some far starts fail, where the quadratic map's stays close; on images that
+      of a pixel and some starts fail, where the quadratic map's stays close; on images that
       differ by a gain and bias alone both find the same corners, and where the image takes
       two intensity levels (a printed marker) it is the ZNCC. It costs a few more sums per
-      evaluation than `"zncc"`. `robust`: `None`, `"charbonnier"` or `"huber"`
-      (for occlusion; aliases of `Charbonnier(robust_scale)`, `Huber(robust_scale)`), or an
-      `AbstractRobust`, for the built-in losses; `robust_scale`: the scale of a kernel named by
-      a string (see `losses.py`).
+      evaluation than `"zncc"`. The levels before the finest are solved with
+      `loss.coarse_loss()`: the loss itself, but for `QuadraticZNCC` its ZNCC (a map that
+      bends fits some wrong alignments of a coarse level: the ZNCC keeps its basin).
+      `robust`: `None`, `"charbonnier"` or `"huber"` (for occlusion; aliases of
+      `Charbonnier(robust_scale)`, `Huber(robust_scale)`), or an `AbstractRobust`, for the
+      built-in losses; `robust_scale`: the scale of a kernel named by a string (see
+      `losses.py`).
     - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (64 px: 3, 128 px: 4,
       256 px: 5: a coarsest level of 16-31 px, where a start 16 px off is 1-2 px off).
       The template's coarsest level must keep a side of at least `MIN_LEVEL_SIZE` (8) pixels.

@@ -119,6 +119,28 @@ def test_float32_statistics_keep_their_precision_at_any_offset_and_scale(offset,
             loss(t32, v32), rel=1e-4)
 
 
+@pytest.mark.parametrize("spread", [1e-5, 1e-3])
+@pytest.mark.parametrize("kind", ["zncc", "quadratic_zncc"])
+def test_float32_statistics_of_a_weighted_part_far_from_the_rest(kind, spread):
+    # half the samples invalid (0, as outside the image) and the valid half nearly flat about
+    # 0.5: moments about the mean of all the values would cancel the valid half's variance away
+    # in float32 (the losses were then 1e3-1e8 times too large, and inf)
+    t = np.asarray(T[:, :1], np.float32)
+    v = np.zeros((200, 1), np.float32)
+    v[100:] = 0.5 + spread * np.random.default_rng(3).random((100, 1))
+    valid = np.repeat(np.float32([0.0, 1.0]), 100)
+
+    def f(v, valid):
+        return jnp.sum(jnp.square(photometric_residuals(t, v, jnp.ones(200, v.dtype), valid,
+                                                        loss=kind))) / 200
+
+    expected = float(f(v.astype(np.float64), valid.astype(np.float64)))
+    assert float(f(v, valid)) == pytest.approx(expected, rel=2e-3)
+    assert 0.0 < expected <= 4.0  # 2 (1 - ρ), ρ >= -1
+    for g in jax.grad(f, argnums=(0, 1))(v, valid):
+        assert np.all(np.isfinite(np.asarray(g)))
+
+
 @pytest.mark.parametrize("kind", [Charbonnier, Huber])
 def test_robust_residual(kind):
     e = jnp.array([-50.0, -1.0, -1e-3, 0.0, 1e-3, 1.0, 50.0])
