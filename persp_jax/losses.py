@@ -491,8 +491,7 @@ def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | Non
         return loss
     if not isinstance(loss, PixelLoss):
         raise ValueError(f"`robust` applies to the built-in losses (SSD, ZNCC, QuadraticZNCC); "
-                         f"the loss "
-                         f"{type(loss).__name__} must apply its own robust kernel, got "
+                         f"the loss {type(loss).__name__} must apply its own robust kernel, got "
                          f"robust={robust!r}")
     if loss.robust is not None:
         raise ValueError(f"`robust` given twice: the loss {loss!r} already has a robust kernel")

@@ -124,7 +124,7 @@ def test_float32_statistics_keep_their_precision_at_any_offset_and_scale(offset,
 def test_float32_statistics_of_a_weighted_part_far_from_the_rest(kind, spread):
     # half the samples invalid (0, as outside the image) and the valid half nearly flat about
     # 0.5: moments about the mean of all the values would cancel the valid half's variance away
-    # in float32 (the losses were then 1e3-1e8 times too large, and inf)
+    # in float32 (ZNCC's loss was then up to ~3400 times too large; the quadratic map's inf)
     t = np.asarray(T[:, :1], np.float32)
     v = np.zeros((200, 1), np.float32)
     v[100:] = 0.5 + spread * np.random.default_rng(3).random((100, 1))
