@@ -61,6 +61,7 @@ PROTOCOL_OPTIONS = {
     "ssd+polish": {"loss": "ssd", "polish": True, "levels": 3},
     "polish": {"polish": True},
     "charbonnier 0.5": {"robust": "charbonnier", "robust_scale": 0.5},
+    "robust=None": {"robust": None},
     "wide_basin=False": {"wide_basin": False},
 }
 

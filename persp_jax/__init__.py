@@ -31,6 +31,7 @@ if TYPE_CHECKING:  # the public names; at run time each is imported on first use
     from .losses import AbstractLoss as AbstractLoss
     from .losses import AbstractRobust as AbstractRobust
     from .losses import Charbonnier as Charbonnier
+    from .losses import GemanMcClure as GemanMcClure
     from .losses import Huber as Huber
     from .losses import QuadraticZNCC as QuadraticZNCC
     from .losses import photometric_residuals as photometric_residuals
@@ -68,6 +69,7 @@ __all__ = [
     "AbstractLoss",
     "AbstractRobust",
     "Charbonnier",
+    "GemanMcClure",
     "Huber",
     "NormalEquationsLevenbergMarquardt",
     "QuadraticZNCC",

@@ -512,12 +512,14 @@ def _rectify(image, corners, height: int, width: int, **warp_kwargs):
 def _refine(template, image, corners, **options):
     """`refine_corners` in float32 on NumPy arrays (it compiles once per shape and option set).
 
-    Options that are None are left at the library's defaults."""
+    Options that are None are left at the library's defaults; `robust="none"` is no kernel."""
     import numpy as np
 
     from .refine import refine_corners
 
     options = {k: v for k, v in options.items() if v is not None}
+    if options.get("robust") == "none":
+        options["robust"] = None
     try:
         return refine_corners(np.asarray(template, np.float32), np.asarray(image, np.float32),
                               np.asarray(corners, np.float32), **options)
@@ -836,9 +838,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                        "zero-mean normalised cross-correlation, which ignores gain and bias; or "
                        "quadratic_zncc, which also absorbs a tone curve (gamma) of the image "
                        f"(default: {_library_default('loss')})")
-        p.add_argument("--robust", choices=[r for r in _choices("losses", "ROBUST") if r],
-                       default=None, help="robust penalty on the residuals, for partly occluded "
-                       "templates (default: none)")
+        p.add_argument("--robust", choices=[*(r for r in _choices("losses", "ROBUST") if r),
+                                            "none"],
+                       default=None, help="robust penalty on the residuals at the finest level: "
+                       "geman_mcclure, under which template pixels far off the image (an "
+                       "occluder) stop pulling; charbonnier or huber, which grow linearly; none, "
+                       "plain least squares (default: geman_mcclure)")
         p.add_argument("--max-steps", type=_int_at_least(1), default=None, metavar="N",
                        help="solver steps per pyramid level at most (default: "
                        f"{_library_default('max_steps')})")

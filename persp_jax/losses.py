@@ -26,11 +26,15 @@ the `max(·, 1)` keeps a template wholly outside finite (residuals 0).
   curvature fitted to the template by least squares (with a ridge); `loss = 2 (1 - ρ)` as ZNCC's.
   Invariant to a gain and bias as ZNCC, and it absorbs a curved tone change (a gamma) that moves
   ZNCC's optimum.
-- A robust kernel, `SSD(robust=Charbonnier(scale))` or `Huber(scale)` (aliases `"charbonnier"`,
-  `"huber"` with `robust_scale`): `ψ` turns the squared error into a robust penalty `2ρ(e)`
-  (`ψ(e) = sign(e) sqrt(2ρ(e))`), linear rather than quadratic beyond the scale `ε`, so occluded
-  pixels pull far less; `ε` is in units of σ. Charbonnier, `ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`, is
-  smooth everywhere; Huber is `e²/2` inside `ε`, `ε(|e| - ε/2)` outside.
+- A robust kernel, `ZNCC(robust=GemanMcClure(scale))`, `Charbonnier(scale)` or `Huber(scale)`
+  (aliases `"geman_mcclure"`, `"charbonnier"`, `"huber"` with `robust_scale`): `ψ` turns the
+  squared error into a robust penalty `2ρ(e)` (`ψ(e) = sign(e) sqrt(2ρ(e))`), so that occluded
+  pixels pull less; `ε` is in units of σ. Geman–McClure, `ρ(e) = (e²/2) / (1 + (e/ε)²)`, is
+  bounded (`ε²/2`): a pixel far off the template pulls less the further off it is, and an
+  occluder's pixels stop pulling at all. Charbonnier, `ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`, and
+  Huber, `e²/2` inside `ε`, `ε(|e| - ε/2)` outside, grow linearly beyond the scale. With a
+  kernel, ZNCC's and QuadraticZNCC's statistics are weighted by it as well (iteratively
+  reweighted least squares, the weights held constant in the derivatives).
 
 Each residual of the built-in losses depends on its own pixel's value and validity, besides a few
 sums over all pixels (`statistics`): the refinement forms their Jacobian in closed form from that
@@ -53,13 +57,14 @@ from jax import Array
 from jaxtyping import ArrayLike, Float, Real
 
 from ._checks import check_pixel_arrays, check_real
-from ._xla import before_reduction
+from ._xla import before_reduction, materialised
 
 __all__ = ["LOSSES", "ROBUST", "SSD", "ZNCC", "AbstractLoss", "AbstractRobust", "Charbonnier",
-           "Huber", "QuadraticZNCC", "as_loss", "photometric_residuals", "template_statistics"]
+           "GemanMcClure", "Huber", "QuadraticZNCC", "as_loss", "photometric_residuals",
+           "template_statistics"]
 
 LossName = Literal["ssd", "zncc", "quadratic_zncc"]
-RobustName = Literal["charbonnier", "huber"]
+RobustName = Literal["geman_mcclure", "charbonnier", "huber"]
 LOSSES: tuple[str, ...] = get_args(LossName)
 ROBUST: tuple[str | None, ...] = (None, *get_args(RobustName))
 
@@ -79,10 +84,12 @@ class AbstractRobust(eqx.Module):
 
     Subclasses hold `scale` (the robust scale `ε`, a positive Python number, in template
     standard deviations) and implement `__call__(e) -> ψ(e)`, elementwise, smooth and finite at
-    `e = 0`.
+    `e = 0`. `convex`: whether `ρ` is convex (a class attribute, True unless a subclass says
+    otherwise); `refine_corners` applies a kernel that is not at the finest level only.
     """
 
     scale: eqx.AbstractVar[float]
+    convex: ClassVar[bool] = True
 
     def __check_init__(self):
         if not (isinstance(self.scale, (int, float)) and np.isfinite(self.scale)
@@ -94,6 +101,15 @@ class AbstractRobust(eqx.Module):
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         """`ψ(e)`, of `e`'s shape."""
 
+    def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        """`ψ(e) / e` (1 at `e = 0`), of `e`'s shape: the factor by which the kernel scales an
+        error, whose square is the pixel's weight in iteratively reweighted least squares (the
+        robust ZNCC's statistics). The built-in kernels have it in closed form."""
+        # double where: ψ(e)/e at e = 0 is 0/0, and its gradient NaN
+        tiny = jnp.abs(e) < 1e-30
+        safe = jnp.where(tiny, 1.0, e)
+        return jnp.where(tiny, 1.0, self(safe) / safe)
+
 
 class Charbonnier(AbstractRobust):
     """`ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`: quadratic near 0, linear beyond `ε`, smooth everywhere.
@@ -102,9 +118,12 @@ class Charbonnier(AbstractRobust):
     scale: float = eqx.field(default=0.02, static=True)
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        return e * self.factor(e)
+
+    def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         # 2ρ/e² = 2 / (1 + sqrt(1 + s)), s = (e/ε)²: no division by e anywhere
         s = jnp.square(e / self.scale)
-        return e * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + s)))
+        return jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + s)))
 
 
 class Huber(AbstractRobust):
@@ -113,15 +132,36 @@ class Huber(AbstractRobust):
     scale: float = eqx.field(default=0.02, static=True)
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        return e * self.factor(e)
+
+    def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         # 2ρ/e² = 1 inside, (2ε|e| - ε²)/e² outside (there e² > ε² > 0: double where)
         a = jnp.abs(e)
         outside = a > self.scale
         e2 = jnp.where(outside, jnp.square(e), 1.0)
-        factor = jnp.where(outside, (2.0 * self.scale * a - self.scale ** 2) / e2, 1.0)
-        return e * jnp.sqrt(factor)
+        return jnp.sqrt(jnp.where(outside, (2.0 * self.scale * a - self.scale ** 2) / e2, 1.0))
 
 
-_ROBUST_KERNELS = {"charbonnier": Charbonnier, "huber": Huber}
+class GemanMcClure(AbstractRobust):
+    """`ρ(e) = (e²/2) / (1 + (e/ε)²)`, `ψ(e) = e / sqrt(1 + (e/ε)²)`: quadratic near 0, bounded
+    by `ε²/2`, smooth everywhere. Its influence `ρ'(e)` is largest at `e = ε` and falls beyond it:
+    pixels of an occluder, far off the template, stop pulling the corners (a kernel that grows
+    linearly still lets them pull, each with the force of a pixel at `ε`). The default scale
+    0.5 (in σ, the errors' unit) is the one the refinement defaults to. Not convex: far from
+    the optimum the loss is flat, so `refine_corners` applies it at the finest level only.
+    """
+
+    scale: float = eqx.field(default=0.5, static=True)
+    convex: ClassVar[bool] = False
+
+    def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        return e * self.factor(e)
+
+    def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
+        return jax.lax.rsqrt(1.0 + jnp.square(e / self.scale))
+
+
+_ROBUST_KERNELS = {"geman_mcclure": GemanMcClure, "charbonnier": Charbonnier, "huber": Huber}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -189,7 +229,8 @@ class AbstractLoss(eqx.Module):
     def coarse_loss(self) -> AbstractLoss:
         """The loss `refine_corners` solves the coarser pyramid levels with (every level but the
         finest, whose only job is to bring the corners into the next level's basin): this loss
-        itself, unless a subclass says otherwise (`QuadraticZNCC`: its ZNCC)."""
+        itself, unless a subclass says otherwise (the built-in losses: without a robust kernel
+        that is not convex; `QuadraticZNCC`: the ZNCC)."""
         return self
 
 
@@ -273,6 +314,15 @@ class PixelLoss(AbstractLoss):
             raise TypeError(f"`robust` must be None or a persp_jax.AbstractRobust, got "
                             f"{self.robust!r}")
 
+    def coarse_loss(self) -> PixelLoss:
+        """This loss, without its robust kernel if that is not convex (`GemanMcClure`): a
+        bounded penalty is flat far from the optimum, which would narrow the basin that the
+        coarse levels are there to widen; the occluder is told apart at the finest level, where
+        the corners are close. A convex kernel (`Charbonnier`, `Huber`) applies at every
+        level."""
+        return self if self.robust is None or self.robust.convex else dataclasses.replace(
+            self, robust=None)
+
     @abc.abstractmethod
     def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
                    mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
@@ -323,6 +373,34 @@ def _inside(mask: Array, valid: Array) -> tuple[Array, Array]:
     return w2, jnp.maximum(jnp.sum(before_reduction(w2)), 1.0)
 
 
+# How many times the normalised losses' statistics are re-estimated under a robust kernel's weights.
+_REWEIGHTING_PASSES = 2
+
+
+def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Array,
+                warped: Array, mask: Array, valid: Array) -> tuple[Array, ...]:
+    """`statistics(template, warped, mask, valid)`, re-estimated `_REWEIGHTING_PASSES` times with
+    every pixel's mask scaled by the kernel's `factor` of its errors under the statistics before
+    (iteratively reweighted least squares; the weight inside the image, first, stays the plain
+    one, the residuals' normalisation). Without a kernel, the plain statistics.
+
+    The weights are held constant in the derivatives: the normal equations then cost what the
+    plain statistics' cost, and where the reweighting has settled (the statistics a fixed point
+    of it) the derivative it leaves out vanishes to first order, as the derivative of a fit with
+    respect to its own optimal parameters does. Their pixels' sums are the plain ones'.
+    """
+    stats = statistics(template, warped, mask, valid)
+    if robust is None:
+        return stats
+    for _ in range(_REWEIGHTING_PASSES):
+        factor = jax.lax.stop_gradient(robust.factor(errors(template, warped, stats)))
+        # one weight per pixel: the root mean square of its channels' factors; a buffer, which
+        # XLA:CPU would otherwise recompute inside each of the statistics' sums
+        weight = materialised(jnp.sqrt(jnp.mean(jnp.square(factor), axis=-1)))
+        stats = (stats[0], *statistics(template, warped, mask * weight, valid)[1:])
+    return stats
+
+
 class SSD(PixelLoss):
     """Sum of squared differences, in units of the template's standard deviation:
     `e = (v - t) / σ_t` (see the module doc). `robust`: `None` or an `AbstractRobust`."""
@@ -342,23 +420,37 @@ class SSD(PixelLoss):
 class ZNCC(PixelLoss):
     """Zero-mean normalised cross-correlation: `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t` per channel,
     `loss = 2 (1 - ZNCC)`; ignores a gain and bias change of the image. `robust`: `None` or an
-    `AbstractRobust`."""
+    `AbstractRobust`: then the means and standard deviations are weighted by the kernel too
+    (twice re-estimated, each pixel's weight scaled by the square of the kernel's `factor` of
+    its errors under the estimate before), so that an occluder, which would shift and widen
+    them and leave the rest of the template misfit at the true corners, takes little part in
+    them. Those weights are held constant in the derivatives."""
 
     uses_values: ClassVar[bool] = True
 
     def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
                    mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
         """Weight inside the image `()`, then the template's and the warped values' weighted
-        means and standard deviations `(C,)` each."""
+        means and standard deviations `(C,)` each (reweighted by the robust kernel, if any)."""
+        return _reweighted(self._plain_statistics, self._errors, self.robust, template, warped,
+                           mask, valid)
+
+    @staticmethod
+    def _plain_statistics(template: Array, warped: Array, mask: Array, valid: Array
+                          ) -> tuple[Array, ...]:
         w2, inside = _inside(mask, valid)
         return (inside, *_weighted_stats(template, w2, inside),
                 *_weighted_stats(warped, w2, inside))
 
+    @staticmethod
+    def _errors(template: Array, warped: Array, statistics: tuple[Array, ...]) -> Array:
+        t_mean, t_std, v_mean, v_std = statistics[1:]
+        return (warped - v_mean) / v_std - (template - t_mean) / t_std
+
     def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
                statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
                ) -> Float[Array, "N C"]:
-        t_mean, t_std, v_mean, v_std = statistics[1:]
-        return (warped - v_mean) / v_std - (template - t_mean) / t_std
+        return self._errors(template, warped, statistics)
 
 
 class QuadraticZNCC(PixelLoss):
@@ -379,7 +471,8 @@ class QuadraticZNCC(PixelLoss):
     `c = E[t'q] / (E[q²] + ridge)`, the ridge-regularised least-squares coefficient of `q` in the
     template. `ridge` (default 0.1, against `E[q²] = 2` for Gaussian values) keeps it stable where
     the image's values take two levels (a printed marker, a page of text: there `q` vanishes and
-    the loss is the ZNCC's). `robust`: `None` or an `AbstractRobust`, as `ZNCC`. In
+    the loss is the ZNCC's). `robust`: `None` or an `AbstractRobust`, as `ZNCC` (the statistics,
+    the map's coefficient among them, reweighted by the kernel). In
     `refine_corners` the coarser pyramid levels are solved with the ZNCC (`coarse_loss`).
     """
 
@@ -393,17 +486,23 @@ class QuadraticZNCC(PixelLoss):
                              f"{self.ridge!r}")
 
     def coarse_loss(self) -> ZNCC:
-        """`ZNCC(robust=self.robust)`: on a coarse, blurred pyramid level a map that bends also
-        fits some wrong alignments, and starts far off (beyond ~16 px for a 128-px template)
-        then end in a wrong basin more often than with the straight map; the finest level, where
-        the corners are fixed, uses the quadratic map."""
-        return ZNCC(robust=self.robust)
+        """The ZNCC, with this loss's robust kernel as `PixelLoss.coarse_loss` keeps it: on a
+        coarse, blurred pyramid level a map that bends also fits some wrong alignments, and
+        starts far off (beyond ~16 px for a 128-px template) then end in a wrong basin more often
+        than with the straight map; the finest level, where the corners are fixed, uses the
+        quadratic map."""
+        return ZNCC(robust=self.robust).coarse_loss()
 
     def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
                    mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
         """Weight inside the image `()`, then the warped values' weighted mean and standard
         deviation, the template's, and the coefficients of `u` and `u² - 1` in `f(u)` `(C,)`
-        each."""
+        each (reweighted by the robust kernel, if any)."""
+        return _reweighted(self._plain_statistics, self._errors, self.robust, template, warped,
+                           mask, valid)
+
+    def _plain_statistics(self, template: Array, warped: Array, mask: Array, valid: Array
+                          ) -> tuple[Array, ...]:
         w2, inside = _inside(mask, valid)
         t_shift, t_scale = _shift_and_scale(template, w2)
         v_shift, v_scale = _shift_and_scale(warped, w2)
@@ -438,12 +537,16 @@ class QuadraticZNCC(PixelLoss):
         return (inside, ex * v_scale + v_shift, std * v_scale, es * t_scale + t_shift,
                 t_std * t_scale, (1.0 - c * skew) * norm, c * norm)
 
-    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
-               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
-               ) -> Float[Array, "N C"]:
+    @staticmethod
+    def _errors(template: Array, warped: Array, statistics: tuple[Array, ...]) -> Array:
         v_mean, v_std, t_mean, t_std, b, c = statistics[1:]
         u = (warped - v_mean) / v_std
         return b * u + c * (jnp.square(u) - 1.0) - (template - t_mean) / t_std
+
+    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
+               ) -> Float[Array, "N C"]:
+        return self._errors(template, warped, statistics)
 
 
 _LOSSES = {"ssd": SSD, "zncc": ZNCC, "quadratic_zncc": QuadraticZNCC}
@@ -457,28 +560,37 @@ def _as_robust(robust, robust_scale) -> AbstractRobust | None:
     if robust is None or isinstance(robust, AbstractRobust):
         return robust
     if isinstance(robust, str) and robust in _ROBUST_KERNELS:
-        return _ROBUST_KERNELS[robust](robust_scale)
+        kernel = _ROBUST_KERNELS[robust]
+        return kernel() if robust_scale is None else kernel(robust_scale)
     error = ValueError if isinstance(robust, str) else TypeError
-    raise error(f"`robust` must be {_choices(ROBUST, 'AbstractRobust')}, got {robust!r}")
+    raise error(f"`robust` must be {_choices((*ROBUST, 'auto'), 'AbstractRobust')}, got "
+                f"{robust!r}")
 
 
-def as_loss(loss: str | AbstractLoss = "ssd", robust: str | AbstractRobust | None = None,
-            robust_scale: float | Real[ArrayLike, ""] = 0.02) -> AbstractLoss:
+def as_loss(loss: str | AbstractLoss = "ssd",
+            robust: str | AbstractRobust | None = None,
+            robust_scale: float | Real[ArrayLike, ""] | None = None) -> AbstractLoss:
     """The loss object that `loss`, `robust` and `robust_scale` name.
 
     **Arguments:**
     - `loss`: `"ssd"`, `"zncc"`, `"quadratic_zncc"` (aliases of `SSD()`, `ZNCC()`,
       `QuadraticZNCC()`) or an `AbstractLoss` instance.
-    - `robust`: `None`, `"charbonnier"`, `"huber"` (aliases of `Charbonnier(robust_scale)`,
-      `Huber(robust_scale)`) or an `AbstractRobust` instance: the robust kernel of a built-in loss
-      (a loss of your own applies its own).
-    - `robust_scale`: the scale of a kernel named by a string, in template standard deviations.
+    - `robust`: `None`, `"geman_mcclure"`, `"charbonnier"`, `"huber"` (aliases of
+      `GemanMcClure(robust_scale)`, `Charbonnier(robust_scale)`, `Huber(robust_scale)`), an
+      `AbstractRobust` instance: the robust kernel of a built-in loss (a loss of your own applies
+      its own); or `"auto"` (the refinement's default): `"geman_mcclure"` for a loss named by a
+      string, and a loss object as it is, with its own kernel or none.
+    - `robust_scale`: the scale of a kernel named by a string, in template standard deviations;
+      `None`: the kernel's default (`GemanMcClure` 0.5, `Charbonnier` and `Huber` 0.02).
 
     **Raises:** `ValueError` for an unknown name, `TypeError` for an object of another type (both
     listing the choices), `ValueError` for a robust kernel that cannot apply (a loss of your own,
     or a built-in loss that already has one) and for a `robust_scale` that is not positive.
     """
-    robust_scale = check_real(robust_scale, "robust_scale", low=0, low_open=True)
+    if robust_scale is not None:
+        robust_scale = check_real(robust_scale, "robust_scale", low=0, low_open=True)
+    if isinstance(robust, str) and robust == "auto":
+        robust = "geman_mcclure" if isinstance(loss, str) else None
     kernel = _as_robust(robust, robust_scale)
     if isinstance(loss, str) and loss in _LOSSES:
         return _LOSSES[loss](robust=kernel)
@@ -505,8 +617,8 @@ def photometric_residuals(
     valid: Real[ArrayLike, "*pixels"] | Sequence,
     *,
     loss: LossName | AbstractLoss = "ssd",
-    robust: RobustName | AbstractRobust | None = None,
-    robust_scale: float | Real[ArrayLike, ""] = 0.02,
+    robust: RobustName | Literal["auto"] | AbstractRobust | None = None,
+    robust_scale: float | Real[ArrayLike, ""] | None = None,
 ) -> Float[Array, " M"]:
     """Residuals `r` with `Σ r² = K · loss`, `K = max(Σ mask², 1)` (see the module doc): the
     loss `as_loss(loss, robust, robust_scale)` of the template values against warped ones.
@@ -520,8 +632,9 @@ def photometric_residuals(
     Weights outside `[0, 1]` are clipped to it (a 0/255 mask reads as 0/1), non-finite ones
     count as 0.
     - `loss`: `"ssd"`, `"zncc"`, `"quadratic_zncc"` or an `AbstractLoss`; `robust`: `None`,
-      `"charbonnier"`, `"huber"` or an `AbstractRobust`; `robust_scale`: the scale of a kernel
-      named by a string, in template standard deviations.
+      `"geman_mcclure"`, `"charbonnier"`, `"huber"`, `"auto"` or an `AbstractRobust`;
+      `robust_scale`: the scale of a kernel named by a string, in template standard deviations
+      (`None`: the kernel's default); see `as_loss`.
 
     **Returns:** residuals, 1-D: for the built-in losses shape `(N·C,)`, pixel-major. Finite for
     any finite input, including all-zero weights (residuals 0) and flat patches.

@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import typing
 from collections.abc import Sequence
-from typing import SupportsIndex
+from typing import Literal, SupportsIndex
 
 import equinox as eqx
 import jax
@@ -261,6 +261,15 @@ def _keeps_the_view(quad: Array, start: Array) -> Array:
     return is_convex(quad) & (area(quad) * area(start) > 0)
 
 
+def _fits(residual: LevelResidual, data, quads: Array) -> tuple[Array, Array]:
+    """How well level-0 `quads` `(n, 4, 2)` fit at `residual`'s level: the loss per covered
+    template weight `(n,)` (a quad cannot fit better by leaving the image) and the coverage
+    `(n,)`, from one warp each."""
+    losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
+        to_level(quads, residual.level), data)
+    return losses / jnp.maximum(coverages, 1e-12), coverages
+
+
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     # the conversions happen here, compiled, rather than as eager operations in
@@ -362,9 +371,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         elif extra and k == choose_at:
             def both(paths, path_ok, residual=residual, data=data, level_solver=level_solver):
                 paths, steps_two, ok_two = solve_paths(residual, data, paths, level_solver)
-                fits, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
-                    to_level(paths, residual.level), data)
-                fits = fits / jnp.maximum(coverages, 1e-12)  # loss per covered template weight
+                fits, coverages = _fits(residual, data, paths)
                 take = (path_ok[1] & ok_two[1] & (coverages[1] >= options.min_coverage)
                         & _keeps_the_view(paths[1], corners)
                         & jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]))
@@ -379,6 +386,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
             met = jnp.max(jnp.abs(paths[1] - paths[0])) < 2.0 ** stages[max(k - 1, 0)][0]
             y, steps, ok = jax.lax.cond(met, direct, both, paths, path_ok)
         else:
+            if k > (choose_at if extra else 0):
+                # a coarser level may have led away (an occluder or a repeated pattern, larger
+                # at its scale than the template's detail): this level starts from the initial
+                # corners instead when it fits them better
+                fits, _ = _fits(residual, data, jnp.stack([y, corners]))
+                y = jnp.where(jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]), corners, y)
             y, steps, ok = solve(residual, data, y, level_solver)
         num_steps.append(steps)
         level_success.append(ok)
@@ -427,8 +440,8 @@ def refine_corners(
     *,
     mask: Shaped[ArrayLike, "h w"] | Sequence | None = None,
     loss: LossName | AbstractLoss = "quadratic_zncc",
-    robust: RobustName | AbstractRobust | None = None,
-    robust_scale: float | Real[ArrayLike, ""] = 0.02,
+    robust: RobustName | Literal["auto"] | AbstractRobust | None = "auto",
+    robust_scale: float | Real[ArrayLike, ""] | None = None,
     levels: SupportsIndex | None = None,
     solver: optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser | None = None,
     rtol: float | Real[ArrayLike, ""] | None = None,
@@ -468,12 +481,22 @@ def refine_corners(
       differ by a gain and bias alone both find the same corners, and where the image takes
       two intensity levels (a printed marker) it is the ZNCC. It costs a few more sums per
       evaluation than `"zncc"`. The levels before the finest are solved with
-      `loss.coarse_loss()`: the loss itself, but for `QuadraticZNCC` its ZNCC (a map that
-      bends fits some wrong alignments of a coarse level: the ZNCC keeps its basin).
-      `robust`: `None`, `"charbonnier"` or `"huber"` (for occlusion; aliases of
-      `Charbonnier(robust_scale)`, `Huber(robust_scale)`), or an `AbstractRobust`, for the
-      built-in losses; `robust_scale`: the scale of a kernel named by a string (see
-      `losses.py`).
+      `loss.coarse_loss()`: for the built-in losses, without a robust kernel that is not convex
+      (which would narrow their basin), and for `QuadraticZNCC` its ZNCC (a map that bends fits
+      some wrong alignments of a coarse level: the ZNCC keeps its basin). Each level after the
+      first starts from the coarser level's corners, or from the initial ones where its own loss
+      (per covered template pixel) is lower there: a coarse level that an occluder or a
+      repeated pattern led away is then not followed.
+    - `robust`: the robust kernel of a built-in loss (see `losses.py`). `"auto"` (the default):
+      `"geman_mcclure"` for a loss named by a string; a loss object is used as it is.
+      `"geman_mcclure"` (`GemanMcClure(robust_scale)`, scale 0.5 by default): a bounded
+      penalty, under which template pixels far off the image (an occluder, a glare, an object
+      in front) stop pulling the corners; where template and image agree it is the plain
+      square. Not convex, it applies at the finest level only. `"charbonnier"`, `"huber"`:
+      convex, at every level, growing linearly (such pixels still pull); `None`: plain least
+      squares; or an `AbstractRobust`. `robust_scale`: the scale of a
+      kernel named by a string, in units of the template's standard deviation (`None`: the
+      kernel's default).
     - `levels`: pyramid levels; default `pyramid.default_levels(h, w)` (64 px: 3, 128 px: 4,
       256 px: 5: a coarsest level of 16-31 px, where a start 16 px off is 1-2 px off).
       The template's coarsest level must keep a side of at least `MIN_LEVEL_SIZE` (8) pixels.

@@ -445,6 +445,11 @@ def test_cli_defaults_are_the_library_defaults(capsys):
     assert f"(default: {defaults['loss'].default})" in text
     args = cli.build_parser("align").parse_args(["align", "t.png", "i.png", "--corners", CORNERS])
     assert args.max_steps is None and args.loss is None  # not passed to the library
+    assert args.robust is None and defaults["robust"].default == "auto"
+    assert "(default: geman_mcclure)" in text  # what "auto" is for a loss named by a string
+    parsed = cli.build_parser("align").parse_args(
+        ["align", "t.png", "i.png", "--corners", CORNERS, "--robust", "none"])
+    assert parsed.robust == "none"  # plain least squares: robust=None for the library
 
 
 def test_overlay_shows_the_truth_and_keeps_the_legend_off_the_photo():

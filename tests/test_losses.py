@@ -21,6 +21,13 @@ def loss(t, v, mask=ONES, valid=ONES, **kw):
                  jnp.sum(jnp.square(mask)))
 
 
+def loss_array(t, v, mask, kind, robust):
+    """`loss` as a traceable function of `v` (the robust kernel's scale 0.5)."""
+    return jnp.sum(jnp.square(photometric_residuals(t, v, mask, jnp.ones(len(mask)), loss=kind,
+                                                    robust=robust, robust_scale=0.5))
+                   ) / jnp.sum(jnp.square(mask))
+
+
 def test_ssd_known_value():
     # loss = mean over pixels and channels of ((v - t) / std_t)²
     expected = np.mean(((np.asarray(V) - np.asarray(T)) / np.asarray(T).std(0)) ** 2)
@@ -42,24 +49,113 @@ def test_zncc_ignores_gain_and_bias():
     assert loss(T, V, loss="zncc") == pytest.approx(2 * (1 - zncc), rel=1e-9)
 
 
-def quadratic_zncc_reference(t, v, w2, ridge=0.1):
-    """float64 NumPy: the mean over the channels of `E[(f(u) - t')²]`, `f(u)` the standardised
-    `u + c·q` (`q` the part of `u²` that `1` and `u` do not explain, `c` its ridge-regularised
-    least-squares coefficient in the standardised template `t'`), from the definitions."""
-    t, v, w2 = (np.asarray(a, np.float64) for a in (t, v, w2))
-    p = w2 / w2.sum()
-
+def reference_errors(kind, t, v, p, ridge=0.1):
+    """float64 NumPy, from the definitions: the errors `(N, C)` of ZNCC (`u - t'`) or
+    QuadraticZNCC (`f(u) - t'`, `f(u)` the standardised `u + c·q`, `q` the part of `u²` that `1`
+    and `u` do not explain, `c` its ridge-regularised least-squares coefficient in the
+    standardised template `t'`), under the pixel probabilities `p` `(N,)`."""
     def standard(a):
         a = a - p @ a
         return a / np.sqrt(p @ a ** 2)
 
-    losses = []
+    out = []
     for ch in range(t.shape[1]):
         tp, u = standard(t[:, ch]), standard(v[:, ch])
-        q = u ** 2 - 1 - (p @ u ** 3) * u
-        c = (p @ (tp * q)) / (p @ q ** 2 + ridge)
-        losses.append(p @ (standard(u + c * q) - tp) ** 2)
-    return float(np.mean(losses))
+        if kind == "zncc":
+            out.append(u - tp)
+        else:
+            q = u ** 2 - 1 - (p @ u ** 3) * u
+            c = (p @ (tp * q)) / (p @ q ** 2 + ridge)
+            out.append(standard(u + c * q) - tp)
+    return np.stack(out, -1)
+
+
+def quadratic_zncc_reference(t, v, w2, ridge=0.1):
+    """float64 NumPy: QuadraticZNCC's loss, the mean over the channels of `E[(f(u) - t')²]`."""
+    t, v, w2 = (np.asarray(a, np.float64) for a in (t, v, w2))
+    p = w2 / w2.sum()
+    return float(np.mean(p @ reference_errors("quadratic_zncc", t, v, p, ridge) ** 2))
+
+
+def reweighted_reference(kind, t, v, w2, robust, weights=None):
+    """float64 NumPy: the loss of ZNCC or QuadraticZNCC (`kind`) with the robust kernel `robust`
+    (a callable `e -> ψ(e)`), its statistics re-estimated twice with each pixel's `w2` times its
+    weight, the mean over its channels of `(ψ(e)/e)²` under the estimate before; or, given
+    `weights` (N,), with those weights (frozen). Returns the loss and the weights of the last
+    estimate."""
+    t, v, w2 = (np.asarray(a, np.float64) for a in (t, v, w2))
+
+    def errors(p):
+        return reference_errors(kind, t, v, p)
+
+    def factor(e):
+        safe = np.where(e == 0, 1.0, e)
+        return np.where(e == 0, 1.0, robust(safe) / safe)
+
+    if weights is None:
+        weights = np.ones(len(w2))
+        for _ in range(2):
+            e = errors(w2 * weights / (w2 * weights).sum())
+            weights = np.mean(factor(e) ** 2, axis=-1)
+    e = errors(w2 * weights / (w2 * weights).sum())
+    return float(np.mean(w2[:, None] * robust(e) ** 2) / w2.mean()), weights
+
+
+def numpy_kernel(name):
+    scale = 0.5
+    return {"geman_mcclure": lambda e: e / np.sqrt(1 + (e / scale) ** 2),
+            "charbonnier": lambda e: e * np.sqrt(2 / (1 + np.sqrt(1 + (e / scale) ** 2)))}[name]
+
+
+OCCLUDED = V.at[:40].set(jnp.asarray(rng.random((40, 2))) * 3.0)  # 20 % outliers
+
+
+@pytest.mark.parametrize("robust", ["geman_mcclure", "charbonnier"])
+@pytest.mark.parametrize("kind", ["zncc", "quadratic_zncc"])
+def test_reweighted_statistics_known_value(kind, robust):
+    w2 = np.linspace(0.1, 1.0, 200)
+    got = loss(T, OCCLUDED, mask=jnp.sqrt(jnp.asarray(w2)), loss=kind, robust=robust,
+               robust_scale=0.5)
+    expected, _ = reweighted_reference(kind, T, OCCLUDED, w2, numpy_kernel(robust))
+    assert got == pytest.approx(expected, rel=1e-9)
+
+
+@pytest.mark.parametrize("robust", ["geman_mcclure", "charbonnier"])
+@pytest.mark.parametrize("kind", ["zncc", "quadratic_zncc"])
+def test_reweighted_statistics_gradients(kind, robust):
+    # the derivative holds the reweighting's weights constant: it is the derivative of the
+    # float64 reference with the weights frozen at the point, by central differences
+    w2 = np.linspace(0.1, 1.0, 200)
+    v0 = np.asarray(OCCLUDED, np.float64)
+    _, frozen = reweighted_reference(kind, T, v0, w2, numpy_kernel(robust))
+    grad = np.asarray(jax.grad(lambda v: loss_array(T, v, jnp.sqrt(jnp.asarray(w2)), kind,
+                                                    robust))(jnp.asarray(v0)))
+    step = 1e-6
+    for i, c in [(0, 0), (5, 1), (60, 0), (150, 1), (199, 0)]:  # outliers and inliers
+        up, down = v0.copy(), v0.copy()
+        up[i, c] += step
+        down[i, c] -= step
+        fd = (reweighted_reference(kind, T, up, w2, numpy_kernel(robust), frozen)[0]
+              - reweighted_reference(kind, T, down, w2, numpy_kernel(robust), frozen)[0]) / (
+                  2 * step)
+        assert grad[i, c] == pytest.approx(fd, rel=1e-5, abs=1e-9)
+
+
+@pytest.mark.parametrize("kind", ["zncc", "quadratic_zncc"])
+def test_reweighted_statistics_leave_out_an_occluder(kind):
+    # the image is the template under a gain and bias but for 20 % outliers (values 2-3 where
+    # the rest is 0.1-1.4): the plain statistics are shifted and widened by them, and leave
+    # every other pixel misfit; reweighted by the bounded kernel, they come mostly from the
+    # rest (two passes: the rest's median residual 0.12 against 0.35 for the ZNCC, 0.05
+    # against 0.18 for the quadratic map)
+    image = (1.3 * T + 0.1).at[:40].set(
+        2.0 + jnp.asarray(np.random.default_rng(7).random((40, 2))))
+
+    def inlier_residual(robust):
+        r = photometric_residuals(T, image, ONES, ONES, loss=kind, robust=robust)
+        return float(jnp.median(jnp.abs(r.reshape(200, 2)[40:])))
+
+    assert inlier_residual("geman_mcclure") < 0.5 * inlier_residual(None)
 
 
 def test_quadratic_zncc_known_value():
@@ -82,12 +178,16 @@ def test_quadratic_zncc_absorbs_a_tone_curve_and_ignores_gain_and_bias():
     assert loss(T, 1.3 * T + 0.1, loss="quadratic_zncc") == pytest.approx(0.0, abs=1e-12)
 
 
-def test_coarse_levels_are_solved_with_the_zncc_of_a_quadratic_zncc():
+def test_coarse_levels_are_solved_with_the_zncc_and_convex_kernels_only():
     assert pj.QuadraticZNCC().coarse_loss() == pj.ZNCC()
     assert (pj.QuadraticZNCC(robust=pj.Huber(0.5)).coarse_loss()
             == pj.ZNCC(robust=pj.Huber(0.5)))
     for own in (pj.SSD(), pj.ZNCC(robust=pj.Charbonnier(0.1)), Orientation()):
         assert own.coarse_loss() is own
+    # a bounded kernel would flatten the coarse levels' basin: the finest level only
+    assert not pj.GemanMcClure.convex and pj.Charbonnier.convex and pj.Huber.convex
+    assert pj.SSD(robust=pj.GemanMcClure()).coarse_loss() == pj.SSD()
+    assert pj.QuadraticZNCC(robust=pj.GemanMcClure(0.3)).coarse_loss() == pj.ZNCC()
 
 
 def test_quadratic_zncc_is_zncc_where_there_is_no_curve_to_fit():
@@ -153,9 +253,41 @@ def test_robust_residual(kind):
     assert np.all(np.isfinite(grad))
 
 
-def test_robust_loss_discounts_outliers():
+def test_geman_mcclure_known_values_and_bound():
+    e = jnp.array([-50.0, -1.0, -1e-3, 0.0, 1e-3, 1.0, 50.0], jnp.float64)
+    scale = 0.5
+    psi = pj.GemanMcClure(scale)(e)
+    # ρ = (e²/2) / (1 + (e/ε)²) = ψ²/2, computed in float64 NumPy
+    e64 = np.asarray(e)
+    np.testing.assert_allclose(np.asarray(psi) ** 2 / 2, e64**2 / 2 / (1 + (e64 / scale) ** 2),
+                               rtol=1e-12)
+    np.testing.assert_allclose(psi[2:5], e[2:5], rtol=1e-5)  # quadratic near 0
+    assert np.all(np.sign(psi) == np.sign(e))
+    # bounded: ρ <= ε²/2, and the pull ψψ' = ρ' falls beyond the scale
+    assert np.all(np.abs(np.asarray(psi)) < scale)
+    pull = jax.grad(lambda x: pj.GemanMcClure(scale)(x) ** 2 / 2)
+    assert float(pull(jnp.float64(50.0))) < 0.01 * float(pull(jnp.float64(scale)))
+    assert np.all(np.isfinite(np.asarray(jax.vmap(jax.grad(pj.GemanMcClure(scale)))(e))))
+
+
+@pytest.mark.parametrize("robust", ["charbonnier", "geman_mcclure"])
+def test_robust_loss_discounts_outliers(robust):
     v = T.at[:40].set(10.0)  # 20 % wild pixels
-    assert loss(T, v, robust="charbonnier") < 0.05 * loss(T, v)
+    assert loss(T, v, robust=robust) < 0.05 * loss(T, v)
+
+
+def test_a_bounded_kernel_lets_outliers_stop_pulling():
+    # the SSD's gradient w.r.t. a wild pixel's value: it shrinks the further off the pixel is
+    # under Geman–McClure, and stays (Charbonnier) or grows (none) otherwise
+    def pull(robust, value):
+        v = V.at[0, 0].set(value)
+        g = jax.grad(lambda v: jnp.sum(jnp.square(photometric_residuals(
+            T, v, ONES, ONES, loss="ssd", robust=robust, robust_scale=0.5))))(v)
+        return abs(float(g[0, 0]))
+
+    assert pull("geman_mcclure", 100.0) < 0.1 * pull("geman_mcclure", 5.0)
+    assert pull("charbonnier", 100.0) == pytest.approx(pull("charbonnier", 5.0), rel=0.2)
+    assert pull(None, 100.0) > 10 * pull(None, 5.0)
 
 
 def test_weights_exclude_pixels_and_normalise():
@@ -190,9 +322,10 @@ def test_bad_choice():
         photometric_residuals(T, V, ONES, ONES, robust="tukey")
 
 
+# (the normalised losses with a kernel: `test_reweighted_statistics_gradients`)
 @pytest.mark.parametrize("kind,robust", [("ssd", None), ("zncc", None), ("ssd", "charbonnier"),
-                                         ("ssd", "huber"), ("quadratic_zncc", None),
-                                         ("quadratic_zncc", "huber")])
+                                         ("ssd", "huber"), ("ssd", "geman_mcclure"),
+                                         ("quadratic_zncc", None)])
 def test_gradients_check_grads(kind, robust):
     from jax.test_util import check_grads
 
@@ -252,8 +385,15 @@ def test_strings_are_aliases_of_the_loss_objects():
     assert as_loss("ssd", "charbonnier") == pj.SSD(robust=pj.Charbonnier(0.02))
     assert as_loss("zncc", "huber", 0.5) == pj.ZNCC(robust=pj.Huber(0.5))
     assert as_loss(pj.ZNCC(), pj.Huber(0.3)) == pj.ZNCC(robust=pj.Huber(0.3))
+    assert as_loss("zncc", "geman_mcclure") == pj.ZNCC(robust=pj.GemanMcClure(0.5))
+    # "auto", the refinement's default: Geman–McClure for a name, a loss object as it is
+    assert as_loss("quadratic_zncc", "auto") == pj.QuadraticZNCC(robust=pj.GemanMcClure())
+    assert as_loss("ssd", "auto", 0.3) == pj.SSD(robust=pj.GemanMcClure(0.3))
+    for obj in (pj.ZNCC(), pj.SSD(robust=pj.Huber(0.1))):
+        assert as_loss(obj, "auto") == obj
     custom = Orientation()
     assert as_loss(custom) is custom
+    assert as_loss(custom, "auto") is custom
     for name, obj, robust in [("ssd", pj.SSD(), None), ("zncc", pj.ZNCC(), None),
                               ("ssd", pj.SSD(robust=pj.Huber(0.5)), "huber")]:
         np.testing.assert_array_equal(

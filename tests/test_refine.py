@@ -93,14 +93,14 @@ def test_occlusion_with_robust_loss():
     occluded = TEMPLATE.copy()
     occluded[:29, :29] = 1.0  # a white patch over 20 % of the template
     c0 = starts(1, 3.0, seed=3)[0]
-    robust = refine_corners(occluded, IMAGE, c0, loss="ssd", robust="charbonnier")
-    ssd = refine_corners(occluded, IMAGE, c0, loss="ssd")
-    assert bool(robust.success)
-    # converged by the §6 criterion (< 1 px; this hard white patch ends near 0.5 px), where SSD
-    # is pulled many pixels away
-    assert corner_error(robust.corners) < 1.0
+    ssd = refine_corners(occluded, IMAGE, c0, loss="ssd", robust=None)
+    # converged (< 1 px; this hard white patch ends near 0.5 px with Charbonnier's, 0.2 px with
+    # the default bounded kernel), where plain least squares is pulled many pixels away
     assert corner_error(ssd.corners) > 5.0
-    assert corner_error(robust.corners) < corner_error(ssd.corners)
+    for robust in ("charbonnier", "auto"):
+        result = refine_corners(occluded, IMAGE, c0, loss="ssd", robust=robust)
+        assert bool(result.success)
+        assert corner_error(result.corners) < 1.0
 
 
 @pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
@@ -237,6 +237,39 @@ def test_defaults_find_a_perspective_template_under_a_tone_curve():
     assert bool(r.success) and bool(zncc.success)
     assert corner_error(r.corners, quad) < 0.15
     assert corner_error(r.corners, quad) < 0.3 * corner_error(zncc.corners, quad)
+
+
+def test_defaults_refine_templates_occluded_by_noise():
+    # 128-px templates cut from astronaut(), 20 % of each replaced by a square of noise (an
+    # occluder unlike the image), starts 2 px off per coordinate. Under plain least squares the
+    # occluder pulls the optimum pixels off (here up to ~5 px from the truth) and leads the
+    # coarse levels away; the default's bounded kernel at the finest level lets it stop pulling
+    import skimage.color
+
+    image = skimage.color.rgb2gray(skimage.data.astronaut()).astype(np.float32)
+    rng = np.random.default_rng(0)
+    size, side = 128, 57
+    templates, trues, starts = [], [], []
+    for _ in range(16):
+        x0, y0 = rng.integers(40, 512 - size - 40, 2)
+        template = image[y0:y0 + size, x0:x0 + size].copy()
+        ox, oy = rng.integers(0, size - side, 2)
+        template[oy:oy + side, ox:ox + side] = rng.random((side, side))
+        true = np.float32([[x0, y0], [x0 + size - 1, y0], [x0 + size - 1, y0 + size - 1],
+                           [x0, y0 + size - 1]])
+        templates.append(template)
+        trues.append(true)
+        starts.append(true + rng.normal(0.0, 2.0, (4, 2)).astype(np.float32))
+
+    def errors(**options):
+        return np.array([corner_error(refine_corners(t, image, c, **options).corners, true)
+                         for t, c, true in zip(templates, starts, trues, strict=True)])
+
+    default, plain = errors(), errors(robust=None)
+    assert np.mean(default < 1.0) >= 0.7  # 12 of 16 seen
+    assert np.mean(default < 1.0) >= np.mean(plain < 1.0)
+    assert np.median(default) < 0.45  # ~0.27 px seen, where plain least squares is ~0.65
+    assert np.median(default) < 0.6 * np.median(plain)
 
 
 def test_wide_basin_finds_far_starts():
