@@ -417,7 +417,35 @@ class SSD(PixelLoss):
         return (warped - template) / template_stats[1]
 
 
-class ZNCC(PixelLoss):
+class _ReweightedLoss(PixelLoss):
+    """A loss whose statistics depend on the warped values and are reweighted by its robust
+    kernel (`_reweighted`): subclasses give the plain statistics and the errors under them."""
+
+    uses_values: ClassVar[bool] = True
+
+    @abc.abstractmethod
+    def _plain_statistics(self, template: Array, warped: Array, mask: Array, valid: Array
+                          ) -> tuple[Array, ...]:
+        """The statistics without the kernel's weights, weight inside the image first."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def _errors(template: Array, warped: Array, statistics: tuple[Array, ...]) -> Array:
+        """The per-pixel errors under `statistics`."""
+
+    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
+        """`_plain_statistics`, reweighted by the robust kernel, if any."""
+        return _reweighted(self._plain_statistics, self._errors, self.robust, template, warped,
+                           mask, valid)
+
+    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
+               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
+               ) -> Float[Array, "N C"]:
+        return self._errors(template, warped, statistics)
+
+
+class ZNCC(_ReweightedLoss):
     """Zero-mean normalised cross-correlation: `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t` per channel,
     `loss = 2 (1 - ZNCC)`; ignores a gain and bias change of the image. `robust`: `None` or an
     `AbstractRobust`: then the means and standard deviations are weighted by the kernel too
@@ -426,18 +454,10 @@ class ZNCC(PixelLoss):
     them and leave the rest of the template misfit at the true corners, takes little part in
     them. Those weights are held constant in the derivatives."""
 
-    uses_values: ClassVar[bool] = True
-
-    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
-                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
-        """Weight inside the image `()`, then the template's and the warped values' weighted
-        means and standard deviations `(C,)` each (reweighted by the robust kernel, if any)."""
-        return _reweighted(self._plain_statistics, self._errors, self.robust, template, warped,
-                           mask, valid)
-
-    @staticmethod
-    def _plain_statistics(template: Array, warped: Array, mask: Array, valid: Array
+    def _plain_statistics(self, template: Array, warped: Array, mask: Array, valid: Array
                           ) -> tuple[Array, ...]:
+        """Weight inside the image `()`, then the template's and the warped values' weighted
+        means and standard deviations `(C,)` each."""
         w2, inside = _inside(mask, valid)
         return (inside, *_weighted_stats(template, w2, inside),
                 *_weighted_stats(warped, w2, inside))
@@ -447,13 +467,8 @@ class ZNCC(PixelLoss):
         t_mean, t_std, v_mean, v_std = statistics[1:]
         return (warped - v_mean) / v_std - (template - t_mean) / t_std
 
-    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
-               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
-               ) -> Float[Array, "N C"]:
-        return self._errors(template, warped, statistics)
 
-
-class QuadraticZNCC(PixelLoss):
+class QuadraticZNCC(_ReweightedLoss):
     """ZNCC against a quadratic intensity map of the image: `e = f(u) - t'`, where
     `t' = (t - μ_t)/σ_t` is the standardised template, `u = (v - μ_v)/σ_v` the standardised
     image values, and `f(u) = (u + c·q) / sqrt(1 + c² E[q²])` the standardised quadratic map, with
@@ -493,16 +508,11 @@ class QuadraticZNCC(PixelLoss):
         quadratic map."""
         return ZNCC(robust=self.robust).coarse_loss()
 
-    def statistics(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
-                   mask: Float[Array, " N"], valid: Float[Array, " N"]) -> tuple[Array, ...]:
-        """Weight inside the image `()`, then the warped values' weighted mean and standard
-        deviation, the template's, and the coefficients of `u` and `u² - 1` in `f(u)` `(C,)`
-        each (reweighted by the robust kernel, if any)."""
-        return _reweighted(self._plain_statistics, self._errors, self.robust, template, warped,
-                           mask, valid)
-
     def _plain_statistics(self, template: Array, warped: Array, mask: Array, valid: Array
                           ) -> tuple[Array, ...]:
+        """Weight inside the image `()`, then the warped values' weighted mean and standard
+        deviation, the template's, and the coefficients of `u` and `u² - 1` in `f(u)` `(C,)`
+        each."""
         w2, inside = _inside(mask, valid)
         t_shift, t_scale = _shift_and_scale(template, w2)
         v_shift, v_scale = _shift_and_scale(warped, w2)
@@ -542,11 +552,6 @@ class QuadraticZNCC(PixelLoss):
         v_mean, v_std, t_mean, t_std, b, c = statistics[1:]
         u = (warped - v_mean) / v_std
         return b * u + c * (jnp.square(u) - 1.0) - (template - t_mean) / t_std
-
-    def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
-               statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
-               ) -> Float[Array, "N C"]:
-        return self._errors(template, warped, statistics)
 
 
 _LOSSES = {"ssd": SSD, "zncc": ZNCC, "quadratic_zncc": QuadraticZNCC}

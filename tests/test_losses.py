@@ -270,6 +270,24 @@ def test_geman_mcclure_known_values_and_bound():
     assert np.all(np.isfinite(np.asarray(jax.vmap(jax.grad(pj.GemanMcClure(scale)))(e))))
 
 
+def test_a_kernel_of_your_own_gets_its_factor_from_psi():
+    # `factor` = ψ(e)/e, 1 at 0 with a finite derivative there, for a kernel that only gives ψ
+    class Cauchy(pj.AbstractRobust):
+        scale: float = 0.5
+
+        def __call__(self, e):
+            return self.scale * jnp.sign(e) * jnp.sqrt(jnp.log1p(jnp.square(e / self.scale)))
+
+    e = jnp.array([-3.0, -0.2, 0.0, 0.2, 3.0], jnp.float64)
+    off = np.array([0, 1, 3, 4])
+    np.testing.assert_allclose(Cauchy().factor(e)[off], Cauchy()(e)[off] / e[off], rtol=1e-12)
+    assert float(Cauchy().factor(e)[2]) == 1.0
+    assert np.isfinite(float(jax.grad(lambda x: Cauchy().factor(x))(jnp.float64(0.0))))
+    for kernel in (pj.GemanMcClure(), pj.Charbonnier(0.5), pj.Huber(0.5)):  # closed forms
+        np.testing.assert_allclose(kernel.factor(e), kernel(e) / jnp.where(e == 0, 1.0, e)
+                                   + (e == 0) * (1.0 - kernel(e)), rtol=1e-12)
+
+
 @pytest.mark.parametrize("robust", ["charbonnier", "geman_mcclure"])
 def test_robust_loss_discounts_outliers(robust):
     v = T.at[:40].set(10.0)  # 20 % wild pixels
@@ -442,6 +460,9 @@ def test_bad_loss_objects():
         as_loss(pj.SSD(robust=pj.Huber()), "charbonnier")
     with pytest.raises(ValueError, match="`scale` of Charbonnier"):
         pj.Charbonnier(-1.0)
+    for scale in (0.0, float("inf"), "0.5"):
+        with pytest.raises(ValueError, match="`scale` of GemanMcClure"):
+            pj.GemanMcClure(scale)
     for ridge in (0.0, -1.0, float("nan"), "0.1"):
         with pytest.raises(ValueError, match="`ridge` of QuadraticZNCC"):
             pj.QuadraticZNCC(ridge=ridge)
