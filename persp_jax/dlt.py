@@ -81,7 +81,19 @@ def _safe_sqrt(x: Array) -> Array:
     return jnp.where(positive, jnp.sqrt(jnp.where(positive, x, 1.0)), 0.0)
 
 
-def _hartley(points: Array, weights: Array, total: Array) -> tuple[Array, Mat3, Mat3]:
+class Similarity(NamedTuple):
+    """The map `(x, y) -> scale · (x, y) + (dx, dy)`, each `(...)`."""
+
+    scale: Array
+    dx: Array
+    dy: Array
+
+    def matrix(self) -> Mat3:
+        return ((self.scale, 0, self.dx), (0, self.scale, self.dy), (0, 0, 1))
+
+
+def _hartley(points: Array, weights: Array, total: Array
+             ) -> tuple[Array, Similarity, Similarity]:
     """Centre `points` `(..., N, 2)` on their weighted centroid and scale them to a weighted mean
     distance of √2 from it; also return the similarity `T` that does it and `T⁻¹`.
 
@@ -108,9 +120,9 @@ def _hartley(points: Array, weights: Array, total: Array) -> tuple[Array, Mat3, 
     # quotient of its own (the derivative of 1/(s·2^-e) would square a tiny number)
     cx, cy = centre[..., 0], centre[..., 1]
     inverse_scale = mean_radius / (root2 * unit)
-    forward = ((s * unit, 0, -s * cx), (0, s * unit, -s * cy), (0, 0, 1))
-    inverse = ((inverse_scale, 0, cx / unit), (0, inverse_scale, cy / unit), (0, 0, 1))
-    return centred * s[..., None, None], forward, inverse  # type: ignore[return-value]
+    forward = Similarity(s * unit, -s * cx, -s * cy)
+    inverse = Similarity(inverse_scale, cx / unit, cy / unit)
+    return centred * s[..., None, None], forward, inverse
 
 
 def _normal_matrix(src: Array, dst: Array, weights: Array) -> Array:
@@ -199,26 +211,85 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
     src = jnp.where(jnp.isfinite(src), src, 0.0)
     dst = jnp.where(jnp.isfinite(dst), dst, 0.0)
     weights = jnp.where((finite & weights_ok)[..., None], weights, 1.0)
-    total = jnp.sum(weights, axis=-1)
-    src_n, src_forward, src_inverse = _hartley(src, weights, total)
-    dst_n, _, dst_inverse = _hartley(dst, weights, total)
-    vector, eigenvalues = _smallest_eigenpair(_normal_matrix(src_n, dst_n, weights))
-    tolerance = max((_DEGENERATE_EPS_FACTOR * eps) ** 2,
-                    _DEGENERATE_EPS_FACTOR * float(jnp.finfo(src.dtype).eps))
+    frame = normalised_frame(src, dst, weights)
+    h, undetermined = _solve(frame, weights, eps)
+    tolerance = _tolerance(eps, src.dtype)
     diagnosis = _Diagnosis(
         not_finite=~finite,
         bad_weights=finite & ~weights_ok,
-        src_degenerate=_no_four_in_general_position(src_n, weights, tolerance),
-        dst_degenerate=_no_four_in_general_position(dst_n, weights, tolerance),
+        src_degenerate=_no_four_in_general_position(frame.src, weights, tolerance),
+        dst_degenerate=_no_four_in_general_position(frame.dst, weights, tolerance),
         # exact-looking data whose homography is still not unique (a safety net for the above)
-        undetermined=eigenvalues[..., 1] <= tolerance * eigenvalues[..., -1],
+        undetermined=undetermined,
     )
+    return _finished(h, frame, diagnosis.any(), eps), diagnosis
+
+
+class Frame(NamedTuple):
+    """A correspondence set in the DLT's normalised coordinates: `src`, `dst` `(..., N, 2)`
+    (Hartley-normalised, see `_hartley`), the similarity `T_src` into them and the inverses
+    `T_src⁻¹`, `T_dst⁻¹` back to pixels."""
+
+    src: Array
+    dst: Array
+    src_forward: Similarity
+    src_inverse: Similarity
+    dst_inverse: Similarity
+
+
+def normalised_frame(src: Array, dst: Array, weights: Array) -> Frame:
+    """The `Frame` of `src`, `dst` `(..., N, 2)` normalised under `weights` `(..., N)` (a
+    positive sum): fixed once, it serves many weighted fits of the same points
+    (`fit_in_frame`)."""
+    total = jnp.sum(weights, axis=-1)
+    src_n, src_forward, src_inverse = _hartley(src, weights, total)
+    dst_n, _, dst_inverse = _hartley(dst, weights, total)
+    return Frame(src_n, dst_n, src_forward, src_inverse, dst_inverse)
+
+
+def _tolerance(eps: float, dtype) -> float:
+    """The degeneracy tests' threshold (see the module notes) for input epsilon `eps`, computed
+    in `dtype`."""
+    return max((_DEGENERATE_EPS_FACTOR * eps) ** 2,
+               _DEGENERATE_EPS_FACTOR * float(jnp.finfo(dtype).eps))
+
+
+def _solve(frame: Frame, weights: Array, eps: float) -> tuple[Mat3, Array]:
+    """The weighted DLT solution in pixels, `T_dst⁻¹ · h · T_src` (not yet scaled), and whether
+    the DLT system is numerically rank-deficient (its second-smallest eigenvalue below the
+    tolerance times its largest) `(...)`."""
+    vector, eigenvalues = _smallest_eigenpair(_normal_matrix(frame.src, frame.dst, weights))
     h = unstack(vector.reshape(vector.shape[:-1] + (3, 3)))
-    h = matmul(dst_inverse, matmul(h, src_forward))  # back to pixels: T_dst⁻¹ · h · T_src
+    h = matmul(frame.dst_inverse.matrix(), matmul(h, frame.src_forward.matrix()))
+    tolerance = _tolerance(eps, frame.src.dtype)
+    return h, eigenvalues[..., 1] <= tolerance * eigenvalues[..., -1]
+
+
+def _finished(h: Mat3, frame: Frame, degenerate: Array, eps: float) -> Array:
+    """`finish`: scaled to `H[2, 2] = 1` (see `finish`), zero where `degenerate`."""
     # the points' spread and centroid, from T_src⁻¹; entries beyond √max of the input's dtype
     # would overflow the eigenvector's cotangent
-    source = (src_inverse[0][0], src_inverse[0][2], src_inverse[1][2])
-    return finish(h, diagnosis.any(), eps, source, bounded=True), diagnosis
+    inverse = frame.src_inverse
+    return finish(h, degenerate, eps, (inverse.scale, inverse.dx, inverse.dy), bounded=True)
+
+
+def fit_in_frame(frame: Frame, weights: Array, eps: float) -> tuple[Array, Array]:
+    """`homography_from_points(src, dst, weights, return_valid=True)` for the frame's points,
+    normalised by the frame's own weights rather than by `weights`: a weighted DLT that skips
+    the normalisation and the leave-one-out collinearity tests (the many fits of a robust
+    estimator's local optimisation, whose weights come from a model of four points in general
+    position). Flags a rank-deficient system and weights that sum to zero. Computed in float64
+    where the frame is float32, rounded once; `eps`: the input dtype's machine epsilon."""
+
+    def fit(src, dst, w, *similarities):
+        forward, inverse, dst_inverse = (Similarity(*similarities[i:i + 3]) for i in (0, 3, 6))
+        local = Frame(src, dst, forward, inverse, dst_inverse)
+        h, undetermined = _solve(local, w, eps)
+        degenerate = undetermined | ~(jnp.sum(w, axis=-1) > 0)
+        return _finished(h, local, degenerate, eps), ~degenerate
+
+    return widened_call(fit, frame.src, frame.dst, weights, *frame.src_forward,
+                        *frame.src_inverse, *frame.dst_inverse)
 
 
 def _prepare(src, dst, weights) -> tuple[Array, Array, Array, np.dtype, float]:

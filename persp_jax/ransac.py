@@ -39,14 +39,19 @@ The elements, in order (after MAGSAC++, Barath et al., CVPR 2020, and LO-RANSAC,
    at random once per call: a sample near the truth stands out on 128 matches as clearly as on
    all, and the ranking costs a fraction.
 4. **Local optimisation: σ-consensus++.** Iteratively re-weighted least squares: weighted DLTs
-   (`homography_from_points`), each weighted by MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)` (1 at
-   `r = 0`, 0 from `r = 3.64·threshold` on) under the previous estimate; a DLT that degenerates
-   keeps the previous estimate. The best hypothesis of a batch, when it beats every sample scored
-   before it (as in LO-RANSAC), gets one iteration, and the result is scored like the samples and
-   replaces the best model so far when its score is higher; the model chosen at the end gets the
-   other `refine_iterations - 1`. One iteration ranks the candidates, and a search that finds a
-   new best in most of its batches (a vmapped batch of pairs does the work of every branch at
-   every step) pays for one DLT a batch rather than `refine_iterations`.
+   (`homography_from_points`' fit), each weighted by MAGSAC++'s weights `w(x) ∝ G(x) - G(x_k)`
+   (1 at `r = 0`, 0 from `r = 3.64·threshold` on) under the previous estimate; a DLT that
+   degenerates (a rank-deficient system) keeps the previous estimate. Every DLT of a call works
+   in one Hartley normalisation, that of all the valid matches, computed once: the weights come
+   from a model of four points in general position, and the normalisation only conditions the
+   system, so each fit is the normal matrix, its smallest eigenvector and the change back to
+   pixels (a third of the XLA kernels of a fit from scratch). The best hypothesis of a batch,
+   when it beats every sample scored before it (as in LO-RANSAC), gets one iteration, and the
+   result is scored like the samples and replaces the best model so far when its score is
+   higher; the model chosen at the end gets the other `refine_iterations - 1`. One iteration
+   ranks the candidates, and a search that finds a new best in most of its batches (a vmapped
+   batch of pairs does the work of every branch at every step) pays for one DLT a batch rather
+   than `refine_iterations`.
    *The noise scale of the final iterations.* MAGSAC++'s weights fall as a residual nears
    `3.64·σ_max`: with `σ_max = threshold` they under-weight the inliers' own tail where the noise
    is large for the threshold (2 px of noise at 3 px), and the estimate loses accuracy. The
@@ -98,7 +103,7 @@ from ._checks import (
     compute_dtype,
 )
 from ._xla import before_reduction
-from .dlt import homography_from_points
+from .dlt import Frame, fit_in_frame, normalised_frame
 from .synthesis import quad_to_quad, transform_points
 from .warp import template_corners
 
@@ -281,15 +286,23 @@ def _oriented(s: Array, d: Array) -> Array:
     return jnp.all(areas(s) * areas(d) > 0, axis=-1)
 
 
+def _frame(src: Array, dst: Array, valid: Array) -> Frame:
+    """The weighted DLTs' normalised coordinates, those of all the valid matches (`valid` a
+    NaN-free mask with at least one True, or the fits are flagged degenerate)."""
+    return normalised_frame(src, dst, jnp.where(valid, 1.0, 0.0).astype(src.dtype))
+
+
 def _refine(h: Array, src: Array, dst: Array, valid: Array, scale: float | Array,
-            iterations: int):
-    """σ-consensus++: `iterations` MAGSAC++-weighted DLTs from `h` (`scale = 1 / (2σ_max²)`);
-    returns the estimate and the weights of the last DLT."""
+            iterations: int, frame: Frame):
+    """σ-consensus++: `iterations` MAGSAC++-weighted DLTs from `h` (`scale = 1 / (2σ_max²)`),
+    each in the matches' `frame` (`_frame`); returns the estimate and the weights of the last
+    DLT."""
+    eps = float(jnp.finfo(src.dtype).eps)
 
     def step(_, carry):
         h, _ = carry
         w = jnp.where(valid, _magsac(_normalised_residuals(h, src, dst, scale))[0], 0.0)
-        new, ok = homography_from_points(src, dst, w, return_valid=True)
+        new, ok = fit_in_frame(frame, w, eps)
         return jnp.where(ok, new, h), w  # a degenerate fit keeps the previous estimate
 
     return jax.lax.fori_loop(0, iterations, step, (h, jnp.zeros_like(valid, h.dtype)))
@@ -358,8 +371,9 @@ def _model_of_sample_jvp(scale, iterations, primals, tangents):
     first, rest = iterations
 
     def model(s, d):
-        fit = _refine(quad_to_quad(s[sample], d[sample]), s, d, valid, scale, first)
-        return _refine(fit[0], s, d, valid, final_scale, rest) if rest else fit
+        frame = _frame(s, d, valid)
+        fit = _refine(quad_to_quad(s[sample], d[sample]), s, d, valid, scale, first, frame)
+        return _refine(fit[0], s, d, valid, final_scale, rest, frame) if rest else fit
 
     return (h, weights), jax.jvp(model, (src, dst), (d_src, d_dst))[1]
 
@@ -387,9 +401,10 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     log_failure = math.log1p(-confidence)
 
     search_iterations = min(_SEARCH_ITERATIONS, refine_iterations)
+    frame = _frame(s_search, d_search, valid)
 
     def local_optimisation(h):
-        h_lo, w_lo = _refine(h, s_search, d_search, valid, scale, search_iterations)
+        h_lo, w_lo = _refine(h, s_search, d_search, valid, scale, search_iterations, frame)
         score, _, count = _evaluate(h_lo, s_search, d_search, valid, scale, threshold)
         return h_lo, w_lo, score, count
 
@@ -462,7 +477,8 @@ def _ransac(src, dst, key, valid, *, threshold, confidence, max_hypotheses, batc
     final_scale = jnp.asarray(scale, src.dtype)  # unused without iterations after the search's
     if rest:
         final_scale = _final_scale(best_h, s_search, d_search, valid, scale)
-        best_h, best_weights = _refine(best_h, s_search, d_search, valid, final_scale, rest)
+        best_h, best_weights = _refine(best_h, s_search, d_search, valid, final_scale, rest,
+                                       frame)
     # the final, differentiable estimate: the search's model of the chosen sample, whose
     # derivative is that of the same σ-consensus++ recomputed from the sample
     h, weights = _model_of_sample(best_h, best_weights, best_sample, src, dst, valid,

@@ -10,6 +10,7 @@ import torch
 from jax.test_util import check_grads
 
 import persp_jax as pj
+from persp_jax import dlt
 
 H_TRUE = np.array([[1.1, 0.12, 5.0], [0.04, 0.92, -3.0], [8e-4, -1.2e-3, 1.0]])
 
@@ -177,6 +178,42 @@ def test_weights(noisy):
                                rtol=1e-10, atol=1e-13)
     relative = np.random.default_rng(6).uniform(0.1, 1.0, n)
     np.testing.assert_allclose(fit(src, dst, relative), fit(src, dst, 5 * relative), rtol=1e-10)
+
+
+def _fit_in_frame(src, dst, frame_weights, weights):
+    src, dst, frame_weights, weights = map(jnp.asarray, (src, dst, frame_weights, weights))
+    frame = dlt.normalised_frame(src, dst, frame_weights)
+    return dlt.fit_in_frame(frame, weights, float(jnp.finfo(src.dtype).eps))
+
+
+def test_fit_in_a_fixed_frame():
+    """The robust estimator's weighted DLTs: the points normalised once (`normalised_frame`),
+    fitted under other weights (`fit_in_frame`)."""
+    rng = np.random.default_rng(9)
+    src, dst = _noisy(rng, n=40, sigma=1.0)
+    weights = rng.uniform(0.0, 1.0, 40)
+    same, ok = _fit_in_frame(src, dst, weights, weights)
+    assert bool(ok)
+    np.testing.assert_allclose(same, fit(src, dst, weights), rtol=1e-10, atol=1e-13)
+    # normalised under other weights: another algebraic weighting, as good a fit
+    other, ok = _fit_in_frame(src, dst, np.ones(40), weights)
+    assert bool(ok)
+    assert _rms(other, src, dst) < 1.02 * _rms(fit(src, dst, weights), src, dst)
+    exact = np.asarray(pj.transform_points(H_TRUE, src))
+    np.testing.assert_allclose(_fit_in_frame(src, exact, np.ones(40), weights)[0], H_TRUE,
+                               rtol=1e-9, atol=1e-12)
+    # float32 in, float32 out, the float64 answer rounded
+    h32, ok = _fit_in_frame(src.astype(np.float32), dst.astype(np.float32),
+                            np.ones(40, np.float32), weights.astype(np.float32))
+    assert h32.dtype == jnp.float32 and bool(ok)
+    np.testing.assert_allclose(h32, other, rtol=2e-5, atol=1e-6)
+    # flagged: no weight, or fewer than four weighted points
+    for bad in (np.zeros(40), np.where(np.arange(40) < 3, 1.0, 0.0)):
+        h, ok = _fit_in_frame(src, dst, np.ones(40), bad)
+        assert not bool(ok)
+        np.testing.assert_array_equal(h, 0.0)
+    check_grads(lambda s, d, w: _fit_in_frame(s, d, np.ones(40), w)[0], (src, dst, weights),
+                order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
 def _symmetric_set():
