@@ -373,16 +373,26 @@ def _inside(mask: Array, valid: Array) -> tuple[Array, Array]:
     return w2, jnp.maximum(jnp.sum(before_reduction(w2)), 1.0)
 
 
-# How many times the normalised losses' statistics are re-estimated under a robust kernel's weights.
-_REWEIGHTING_PASSES = 2
+# The normalised losses' statistics under a robust kernel's weights are re-estimated until no
+# pixel's weight changes by more than this, at most this many times.
+_REWEIGHTING_TOLERANCE = 0.02
+_MOST_REWEIGHTING_PASSES = 8
 
 
 def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Array,
                 warped: Array, mask: Array, valid: Array) -> tuple[Array, ...]:
-    """`statistics(template, warped, mask, valid)`, re-estimated `_REWEIGHTING_PASSES` times with
-    every pixel's mask scaled by the kernel's `factor` of its errors under the statistics before
-    (iteratively reweighted least squares; the weight inside the image, first, stays the plain
-    one, the residuals' normalisation). Without a kernel, the plain statistics.
+    """`statistics(template, warped, mask, valid)`, re-estimated with every pixel's mask scaled by
+    the kernel's `factor` of its errors under the statistics before (iteratively reweighted least
+    squares) until the weights settle: no pixel's weight changes by more than
+    `_REWEIGHTING_TOLERANCE` (0.02), or `_MOST_REWEIGHTING_PASSES` (8) estimates. The weight
+    inside the image, first, stays the plain one (the residuals' normalisation). Without a
+    kernel, the plain statistics.
+
+    An occluder that takes a large part of the template shifts and widens the plain statistics,
+    and the first weights, from errors under them, single it out only in part; each pass
+    singles it out more. So the passes go on while the weights change: where the template
+    agrees with the image they settle at once (two reweighted estimates, the fewest), and a
+    large occluder gets more.
 
     The weights are held constant in the derivatives: the normal equations then cost what the
     plain statistics' cost, and where the reweighting has settled (the statistics a fixed point
@@ -392,13 +402,32 @@ def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Arr
     stats = statistics(template, warped, mask, valid)
     if robust is None:
         return stats
-    for _ in range(_REWEIGHTING_PASSES):
-        factor = jax.lax.stop_gradient(robust.factor(errors(template, warped, stats)))
+    # the passes only find the weights, whose derivatives are left out: a loop over constants
+    # (reverse-mode autodiff cannot pass through a while loop)
+    fixed = [jax.lax.stop_gradient(a) for a in (template, warped, mask, valid)]
+
+    def weight(stats):
+        factor = robust.factor(errors(fixed[0], fixed[1], stats))
         # one weight per pixel: the root mean square of its channels' factors; a buffer, which
         # XLA:CPU would otherwise recompute inside each of the statistics' sums
-        weight = materialised(jnp.sqrt(jnp.mean(jnp.square(factor), axis=-1)))
-        stats = (stats[0], *statistics(template, warped, mask * weight, valid)[1:])
-    return stats
+        return materialised(jnp.sqrt(jnp.mean(jnp.square(factor), axis=-1)))
+
+    plain = jax.lax.stop_gradient(stats)
+
+    def unsettled(carry):
+        passes, _, change = carry
+        return (passes < _MOST_REWEIGHTING_PASSES - 1) & (change > _REWEIGHTING_TOLERANCE)
+
+    def reweight(carry):
+        passes, w, _ = carry
+        estimate = statistics(fixed[0], fixed[1], fixed[2] * w, fixed[3])
+        new = weight((plain[0], *estimate[1:]))
+        return passes + 1, new, jnp.max(jnp.abs(new - w))
+
+    first = weight(plain)
+    _, w, _ = jax.lax.while_loop(unsettled, reweight,
+                                 (0, first, jnp.asarray(jnp.inf, first.dtype)))
+    return (stats[0], *statistics(template, warped, mask * w, valid)[1:])
 
 
 class SSD(PixelLoss):
@@ -449,10 +478,10 @@ class ZNCC(_ReweightedLoss):
     """Zero-mean normalised cross-correlation: `e = (v - μ_v)/σ_v - (t - μ_t)/σ_t` per channel,
     `loss = 2 (1 - ZNCC)`; ignores a gain and bias change of the image. `robust`: `None` or an
     `AbstractRobust`: then the means and standard deviations are weighted by the kernel too
-    (twice re-estimated, each pixel's weight scaled by the square of the kernel's `factor` of
-    its errors under the estimate before), so that an occluder, which would shift and widen
-    them and leave the rest of the template misfit at the true corners, takes little part in
-    them. Those weights are held constant in the derivatives."""
+    (re-estimated until the weights settle, each pixel's weight scaled by the square of the
+    kernel's `factor` of its errors under the estimate before), so that an occluder, which
+    would shift and widen them and leave the rest of the template misfit at the true corners,
+    takes little part in them. Those weights are held constant in the derivatives."""
 
     def _plain_statistics(self, template: Array, warped: Array, mask: Array, valid: Array
                           ) -> tuple[Array, ...]:

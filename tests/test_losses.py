@@ -79,10 +79,10 @@ def quadratic_zncc_reference(t, v, w2, ridge=0.1):
 
 def reweighted_reference(kind, t, v, w2, robust, weights=None):
     """float64 NumPy: the loss of ZNCC or QuadraticZNCC (`kind`) with the robust kernel `robust`
-    (a callable `e -> ψ(e)`), its statistics re-estimated twice with each pixel's `w2` times its
-    weight, the mean over its channels of `(ψ(e)/e)²` under the estimate before; or, given
-    `weights` (N,), with those weights (frozen). Returns the loss and the weights of the last
-    estimate."""
+    (a callable `e -> ψ(e)`), its statistics re-estimated with each pixel's `w2` times its
+    weight, the mean over its channels of `(ψ(e)/e)²` under the estimate before, until no
+    pixel's root weight changes by more than 0.02 or 8 estimates; or, given `weights` (N,), with
+    those weights (frozen). Returns the loss and the weights of the last estimate."""
     t, v, w2 = (np.asarray(a, np.float64) for a in (t, v, w2))
 
     def errors(p):
@@ -93,10 +93,12 @@ def reweighted_reference(kind, t, v, w2, robust, weights=None):
         return np.where(e == 0, 1.0, robust(safe) / safe)
 
     if weights is None:
-        weights = np.ones(len(w2))
-        for _ in range(2):
-            e = errors(w2 * weights / (w2 * weights).sum())
-            weights = np.mean(factor(e) ** 2, axis=-1)
+        weights = np.mean(factor(errors(w2 / w2.sum())) ** 2, axis=-1)
+        passes, change = 0, np.inf
+        while passes < 7 and change > 0.02:
+            new = np.mean(factor(errors(w2 * weights / (w2 * weights).sum())) ** 2, axis=-1)
+            change = np.max(np.abs(np.sqrt(new) - np.sqrt(weights)))
+            weights, passes = new, passes + 1
     e = errors(w2 * weights / (w2 * weights).sum())
     return float(np.mean(w2[:, None] * robust(e) ** 2) / w2.mean()), weights
 
@@ -146,8 +148,8 @@ def test_reweighted_statistics_leave_out_an_occluder(kind):
     # the image is the template under a gain and bias but for 20 % outliers (values 2-3 where
     # the rest is 0.1-1.4): the plain statistics are shifted and widened by them, and leave
     # every other pixel misfit; reweighted by the bounded kernel, they come mostly from the
-    # rest (two passes: the rest's median residual 0.12 against 0.35 for the ZNCC, 0.05
-    # against 0.18 for the quadratic map)
+    # rest (the rest's median residual 0.025 against 0.35 for the ZNCC, 0.056 against 0.18 for
+    # the quadratic map)
     image = (1.3 * T + 0.1).at[:40].set(
         2.0 + jnp.asarray(np.random.default_rng(7).random((40, 2))))
 

@@ -103,6 +103,18 @@ def test_occlusion_with_robust_loss():
         assert corner_error(result.corners) < 1.0
 
 
+def test_defaults_find_templates_under_a_flat_occluder():
+    # the same white patch with the default loss: the ZNCC's statistics, which the patch shifts
+    # and widens, are reweighted until the weights settle (a fixed two passes left 4.9 px from
+    # the first of these starts and 0.25-0.38 px from the others)
+    occluded = TEMPLATE.copy()
+    occluded[:29, :29] = 1.0
+    for seed in range(3, 9):
+        result = refine_corners(occluded, IMAGE, starts(1, 3.0, seed=seed)[0])
+        assert bool(result.success)
+        assert corner_error(result.corners) < 0.25
+
+
 @pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
 @pytest.mark.parametrize("prefilter", [True, False], ids=["prefilter", "no-prefilter"])
 def test_masked_template_pixels_never_reach_the_loss(polish, prefilter):
