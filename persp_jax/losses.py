@@ -72,6 +72,9 @@ ROBUST: tuple[str | None, ...] = (None, *get_args(RobustName))
 # values (nor than the absolute floor below): a flat or empty patch gets finite normalised errors.
 _STD_REL_FLOOR = 1e-6
 _STD_ABS_FLOOR = 1e-12
+# The least variance, in `_shift_and_scale`'s units, that `QuadraticZNCC`'s higher moments are
+# divided by (see there).
+_MOMENT_VARIANCE_FLOOR = 1e-8
 
 
 # ---------------------------------------------------------------------------------------------
@@ -368,9 +371,17 @@ class PixelLoss(AbstractLoss):
 
 
 def _inside(mask: Array, valid: Array) -> tuple[Array, Array]:
-    """Per-pixel squared weights `(N,)` and their sum inside the image, at least 1, `()`."""
+    """Per-pixel squared weights `(N,)` of the statistics and their sum inside the image, at
+    least 1, `()`.
+
+    Where no pixel weighs (all masked out, or all outside the image) every residual is 0, and
+    the statistics are those of all the pixels alike (weights `1/N`): with weights 0 the values
+    would be standardised by the variance floor alone, and their derivatives overflow.
+    """
     w2 = jnp.square(mask) * jnp.square(valid)
-    return w2, jnp.maximum(jnp.sum(before_reduction(w2)), 1.0)
+    total = jnp.sum(before_reduction(w2))
+    w2 = jnp.where(total > 0, w2, 1.0 / w2.shape[0])
+    return w2, jnp.maximum(total, 1.0)
 
 
 # The normalised losses' statistics under a robust kernel's weights are re-estimated until no
@@ -560,11 +571,20 @@ class QuadraticZNCC(_ReweightedLoss):
         t_var = (jnp.maximum(es2 - jnp.square(es), 0.0)
                  + _variance_floor(es2, t_shift, t_scale))
         std, t_std = jnp.sqrt(var), jnp.sqrt(t_var)
-        skew = (ex3 - 3.0 * ex * ex2 + 2.0 * ex ** 3) / (var * std)
-        kurtosis = (ex4 - 4.0 * ex * ex3 + 6.0 * jnp.square(ex) * ex2 - 3.0 * ex ** 4) / var ** 2
-        corr = (esx - es * ex) / (t_std * std)  # E[t'u], the ZNCC
+        # the higher moments' ratios with the variances held above a floor (in the scaled units
+        # the largest deviation is about 1, so only a flat patch, whose variance is its own
+        # floor, ~1e-24, reaches it): a flat patch's variance squared, and the square of that in
+        # the derivative, would underflow float32 to 0 and the ratios be 0 / 0
+        moment_var = jnp.maximum(var, _MOMENT_VARIANCE_FLOOR)
+        moment_std = jnp.sqrt(moment_var)
+        moment_t_std = jnp.sqrt(jnp.maximum(t_var, _MOMENT_VARIANCE_FLOOR))
+        skew = (ex3 - 3.0 * ex * ex2 + 2.0 * ex ** 3) / (moment_var * moment_std)
+        kurtosis = ((ex4 - 4.0 * ex * ex3 + 6.0 * jnp.square(ex) * ex2 - 3.0 * ex ** 4)
+                    / jnp.square(moment_var))
+        corr = (esx - es * ex) / (moment_t_std * moment_std)  # E[t'u], the ZNCC
         # E[t'u²] = E[(s - E s)(x - E x)²] / (σ_s σ_x²)
-        by_square = (esx2 - 2.0 * ex * esx + jnp.square(ex) * es - es * central2) / (t_std * var)
+        by_square = ((esx2 - 2.0 * ex * esx + jnp.square(ex) * es - es * central2)
+                     / (moment_t_std * moment_var))
         # E[q²] >= 0 (Cauchy–Schwarz) up to rounding
         q_var = jnp.maximum(kurtosis - 1.0 - jnp.square(skew), 0.0)
         # |E[t'q]| <= sqrt(E[q²]), so |c| <= max over x of x / (x² + ridge): held there against

@@ -333,6 +333,37 @@ def test_nothing_inside_is_finite(kind):
                                                                loss=kind))))
 
 
+_T32 = np.asarray(T, np.float32)
+_DEGENERATE_PATCHES = {  # template, warped, mask, valid: float32, where underflow happens
+    "black warped": (_T32, np.zeros_like(_T32), np.ones(200), np.ones(200)),
+    "subnormal warped": (_T32, _T32 * np.float32(1e-38), np.ones(200), np.ones(200)),
+    "both black": (np.zeros_like(_T32), np.zeros_like(_T32), np.ones(200), np.ones(200)),
+    "both flat": (np.full_like(_T32, 0.5), np.full_like(_T32, 0.5), np.ones(200), np.ones(200)),
+    "all masked": (_T32, _T32 * 0.5, np.zeros(200), np.ones(200)),
+    "all masked, black": (np.zeros_like(_T32), np.zeros_like(_T32), np.zeros(200), np.ones(200)),
+    "nothing inside": (_T32, _T32 * 0.5, np.ones(200), np.zeros(200)),
+    "one pixel": (_T32[:1], _T32[:1] * 0.3, np.ones(1), np.ones(1)),
+}
+
+
+@pytest.mark.parametrize("robust", [None, "geman_mcclure", "charbonnier"])
+@pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])
+@pytest.mark.parametrize("case", list(_DEGENERATE_PATCHES))
+def test_degenerate_patches_have_finite_values_and_gradients_in_float32(case, kind, robust):
+    # flat, black, subnormal, empty or single-pixel patches: the variances sit at their floor,
+    # whose powers (the quadratic map's moments) and their derivatives must not underflow
+    args = [jnp.asarray(a, jnp.float32) for a in _DEGENERATE_PATCHES[case]]
+
+    def f(*a):
+        return jnp.sum(jnp.square(photometric_residuals(*a, loss=kind, robust=robust)))
+
+    with jax.enable_x64(False):
+        value, grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2, 3)))(*args)
+    assert np.isfinite(float(value))
+    for g in grads:
+        assert np.all(np.isfinite(np.asarray(g)))
+
+
 def test_bad_choice():
     # a ValueError naming the argument; under runtime type checking the Literal annotation's
     # TypeError, naming it too

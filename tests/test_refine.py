@@ -103,6 +103,26 @@ def test_occlusion_with_robust_loss():
         assert corner_error(result.corners) < 1.0
 
 
+def test_flat_inputs_give_finite_losses_and_gradients_in_float32():
+    # a black image, a template wholly masked out (or NaN, which counts as masked), with the
+    # default loss in float32: the loss's variances sit at their floor there
+    ones = np.ones((S, S), np.float32)
+    cases = [(TEMPLATE, np.zeros_like(IMAGE), ones), (TEMPLATE, IMAGE, 0 * ones),
+             (np.full_like(TEMPLATE, np.nan), IMAGE, ones)]
+    start = jnp.asarray(starts(1, 1.0, seed=2)[0])
+
+    @jax.jit
+    def loss_and_gradient(template, image, mask, corners):
+        return jax.value_and_grad(
+            lambda c: refine_corners(template, image, c, mask=mask).loss)(corners)
+
+    with jax.enable_x64(False):
+        for template, image, mask in cases:
+            value, gradient = loss_and_gradient(template, image, mask, start)
+            assert np.isfinite(float(value))
+            assert np.all(np.isfinite(np.asarray(gradient)))
+
+
 def test_defaults_find_templates_under_a_flat_occluder():
     # the same white patch with the default loss: the ZNCC's statistics, which the patch shifts
     # and widens, are reweighted until the weights settle (a fixed two passes left 4.9 px from
