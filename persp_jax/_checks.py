@@ -181,6 +181,14 @@ def check_real(value, name: str, *, low: float | int | None = None,
     return number
 
 
+def check_concrete(value, name: str, function: str, alternative: str) -> None:
+    """A `TypeError` naming `name` if `value` is traced (inside `jax.jit`, `vmap`, `grad`): the
+    eager checker `function` reads values; `alternative` flags the same cases under `jit`."""
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(value)):
+        raise TypeError(f"`{name}` is traced (inside jax.jit, vmap or grad): `{function}` reads "
+                        f"values and runs eagerly only; under jit use `{alternative}`")
+
+
 def check_bool(value, name: str) -> bool:
     """`value` as a Python bool (a Python or NumPy bool)."""
     if not isinstance(value, (bool, np.bool_)):
@@ -226,9 +234,9 @@ def check_pixel_arrays(*, template, warped, mask, valid):
     arrays = {k: jnp.asarray(as_array(v, k, allow_bool=k in ("mask", "valid")))
               for k, v in arrays.items()}
     t = arrays["template"]
-    if t.ndim not in (2, 3) or t.shape[-1] < 1:
-        raise ValueError("`template` must have shape (N, C) or (h, w, C) with C >= 1, got shape "
-                         f"{t.shape}")
+    if t.ndim not in (2, 3) or min(t.shape) < 1:
+        raise ValueError("`template` must have shape (N, C) or (h, w, C) with at least one "
+                         f"pixel and C >= 1, got shape {t.shape}")
     expected = {"warped": t.shape, "mask": t.shape[:-1], "valid": t.shape[:-1]}
     for k, shape in expected.items():
         if arrays[k].shape != shape:

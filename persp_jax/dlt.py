@@ -59,6 +59,7 @@ from ._checks import (
     as_points,
     broadcast_batch,
     check_bool,
+    check_concrete,
     check_trailing,
     compute_dtype,
     widened_call,
@@ -211,6 +212,13 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
     src = jnp.where(jnp.isfinite(src), src, 0.0)
     dst = jnp.where(jnp.isfinite(dst), dst, 0.0)
     weights = jnp.where((finite & weights_ok)[..., None], weights, 1.0)
+    # only relative weights matter: scaled exactly by the power of two that brings the largest
+    # to [0.5, 1), so that the moments' sums (and their derivatives) neither overflow nor
+    # underflow for weights near the dtype's limits
+    largest = jax.lax.stop_gradient(jnp.max(weights, axis=-1))
+    exponent = jnp.where(largest > 0, jnp.frexp(largest)[1], 0)
+    weights = weights * jnp.ldexp(jnp.ones_like(largest), -jnp.clip(exponent, -125, 125))[
+        ..., None]
     frame = normalised_frame(src, dst, weights)
     h, undetermined = _solve(frame, weights, eps)
     tolerance = _tolerance(eps, src.dtype)
@@ -371,6 +379,9 @@ def check_correspondences(
     masks padded matches: they are ignored whatever their values, and a set with fewer than 4
     valid matches raises.
     """
+    for value, name in ((src, "src"), (dst, "dst"), (weights, "weights"), (valid, "valid")):
+        check_concrete(value, name, "check_correspondences",
+                       "homography_from_points(..., return_valid=True)")
     if valid is not None:
         s, d = as_points(src, "src"), as_points(dst, "dst")
         n = s.shape[-2]

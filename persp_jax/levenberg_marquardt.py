@@ -24,6 +24,8 @@ import optimistix as optx
 from jax import Array
 from jaxtyping import PyTree
 
+from ._checks import check_real
+
 __all__ = ["NormalEquationsLevenbergMarquardt"]
 
 
@@ -97,6 +99,12 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     norm: Callable[[PyTree], Array] = optx.rms_norm
     search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
     stop_at_start: bool = eqx.field(default=True, static=True)
+
+    def __check_init__(self):
+        for name in ("rtol", "atol"):
+            value = getattr(self, name)
+            if not isinstance(value, jax.core.Tracer):  # traced tolerances cannot be read
+                check_real(value, name, low=0)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> _State:
         del fn, args, options, tags

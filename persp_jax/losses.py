@@ -82,6 +82,25 @@ _MOMENT_VARIANCE_FLOOR = 1e-8
 # ---------------------------------------------------------------------------------------------
 
 
+# The robust scales a kernel accepts, in template standard deviations: beyond them the kernel
+# is the plain square or a constant in float32, and its derivatives overflow (`(e/ε)²`).
+_SCALE_RANGE = (1e-6, 1e6)
+
+
+def _number(value):
+    """A real scalar (a Python or NumPy number, or a concrete 0-d array; not a bool) as a Python
+    float; anything else as it is, for the check that follows to refuse: the options of the
+    kernels and losses are static (hashable) fields."""
+    if isinstance(value, (bool, np.bool_)) or isinstance(value, jax.core.Tracer):
+        return value
+    if isinstance(value, (int, float, np.integer, np.floating)) or (
+            isinstance(value, (np.ndarray, jax.Array)) and value.ndim == 0
+            and jnp.issubdtype(value.dtype, jnp.number)
+            and not jnp.issubdtype(value.dtype, jnp.complexfloating)):
+        return float(value)
+    return value
+
+
 class AbstractRobust(eqx.Module):
     """A robust kernel: `ψ(e)` with `ψ(e)² = 2ρ(e)`, `ψ(e) ≈ e` for `|e|` well under `scale`.
 
@@ -95,10 +114,10 @@ class AbstractRobust(eqx.Module):
     convex: ClassVar[bool] = True
 
     def __check_init__(self):
-        if not (isinstance(self.scale, (int, float)) and np.isfinite(self.scale)
-                and self.scale > 0):
-            raise ValueError(f"`scale` of {type(self).__name__} must be a positive finite number, "
-                             f"got {self.scale!r}")
+        low, high = _SCALE_RANGE
+        if not (isinstance(self.scale, float) and low <= self.scale <= high):
+            raise ValueError(f"`scale` of {type(self).__name__} must be a real number in "
+                             f"[{low:g}, {high:g}], got {self.scale!r}")
 
     @abc.abstractmethod
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
@@ -118,7 +137,7 @@ class Charbonnier(AbstractRobust):
     """`ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`: quadratic near 0, linear beyond `ε`, smooth everywhere.
     """
 
-    scale: float = eqx.field(default=0.02, static=True)
+    scale: float = eqx.field(default=0.02, static=True, converter=_number)
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         return e * self.factor(e)
@@ -132,7 +151,7 @@ class Charbonnier(AbstractRobust):
 class Huber(AbstractRobust):
     """`ρ(e) = e²/2` for `|e| <= ε`, `ε(|e| - ε/2)` beyond."""
 
-    scale: float = eqx.field(default=0.02, static=True)
+    scale: float = eqx.field(default=0.02, static=True, converter=_number)
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         return e * self.factor(e)
@@ -154,7 +173,7 @@ class GemanMcClure(AbstractRobust):
     the optimum the loss is flat, so `refine_corners` applies it at the finest level only.
     """
 
-    scale: float = eqx.field(default=0.5, static=True)
+    scale: float = eqx.field(default=0.5, static=True, converter=_number)
     convex: ClassVar[bool] = False
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
@@ -532,11 +551,10 @@ class QuadraticZNCC(_ReweightedLoss):
     """
 
     uses_values: ClassVar[bool] = True
-    ridge: float = eqx.field(default=0.1, static=True)
+    ridge: float = eqx.field(default=0.1, static=True, converter=_number)
 
     def __check_init__(self):
-        if not (isinstance(self.ridge, (int, float)) and np.isfinite(self.ridge)
-                and self.ridge > 0):
+        if not (isinstance(self.ridge, float) and np.isfinite(self.ridge) and self.ridge > 0):
             raise ValueError(f"`ridge` of QuadraticZNCC must be a positive finite number, got "
                              f"{self.ridge!r}")
 
@@ -634,17 +652,26 @@ def as_loss(loss: str | AbstractLoss = "ssd",
       `AbstractRobust` instance: the robust kernel of a built-in loss (a loss of your own applies
       its own); or `"auto"` (the refinement's default): `"geman_mcclure"` for a loss named by a
       string, and a loss object as it is, with its own kernel or none.
-    - `robust_scale`: the scale of a kernel named by a string, in template standard deviations;
-      `None`: the kernel's default (`GemanMcClure` 0.5, `Charbonnier` and `Huber` 0.02).
+    - `robust_scale`: the scale of a kernel named by a string, in template standard deviations,
+      from 1e-6 to 1e6; `None`: the kernel's default (`GemanMcClure` 0.5, `Charbonnier` and
+      `Huber` 0.02). Given with no kernel named by a string (`robust=None`, a kernel object, or
+      `"auto"` with a loss object), it is a `ValueError`: it would be ignored.
 
     **Raises:** `ValueError` for an unknown name, `TypeError` for an object of another type (both
     listing the choices), `ValueError` for a robust kernel that cannot apply (a loss of your own,
     or a built-in loss that already has one) and for a `robust_scale` that is not positive.
     """
     if robust_scale is not None:
-        robust_scale = check_real(robust_scale, "robust_scale", low=0, low_open=True)
+        robust_scale = check_real(robust_scale, "robust_scale", low=_SCALE_RANGE[0],
+                                  high=_SCALE_RANGE[1])
+    given = robust
     if isinstance(robust, str) and robust == "auto":
         robust = "geman_mcclure" if isinstance(loss, str) else None
+    if robust_scale is not None and not isinstance(robust, str):
+        why = ("a loss object keeps its own kernel" if isinstance(given, str)
+               else f"`robust={given!r}` names no kernel")
+        raise ValueError(f"`robust_scale` is the scale of a robust kernel named by a string, "
+                         f"and would be ignored: {why}")
     kernel = _as_robust(robust, robust_scale)
     if isinstance(loss, str) and loss in _LOSSES:
         return _LOSSES[loss](robust=kernel)
@@ -684,7 +711,8 @@ def photometric_residuals(
     - `mask`: the template's weights in `[0, 1]`, shape `(N,)` or `(h, w)`.
     - `valid`: the samples' validity in `[0, 1]` (0 outside the image), the mask's shape.
     Weights outside `[0, 1]` are clipped to it (a 0/255 mask reads as 0/1), non-finite ones
-    count as 0.
+    count as 0; a pixel whose template (or warped) value is NaN or infinite counts as masked
+    out (or invalid).
     - `loss`: `"ssd"`, `"zncc"`, `"quadratic_zncc"` or an `AbstractLoss`; `robust`: `None`,
       `"geman_mcclure"`, `"charbonnier"`, `"huber"`, `"auto"` or an `AbstractRobust`;
       `robust_scale`: the scale of a kernel named by a string, in template standard deviations
@@ -696,7 +724,14 @@ def photometric_residuals(
     loss = as_loss(loss, robust, robust_scale)
     template, warped, mask, valid = check_pixel_arrays(template=template, warped=warped,
                                                        mask=mask, valid=valid)
-    return loss.residuals(template, warped, unit_weights(mask), unit_weights(valid))
+    mask, valid = unit_weights(mask), unit_weights(valid)
+    # a pixel whose template or warped value is not finite leaves the loss as a masked or
+    # invalid one (double where: 0·NaN would still be NaN in every normalised residual)
+    template_ok = jnp.all(jnp.isfinite(template), axis=-1)
+    warped_ok = jnp.all(jnp.isfinite(warped), axis=-1)
+    return loss.residuals(jnp.where(template_ok[..., None], template, 0.0),
+                          jnp.where(warped_ok[..., None], warped, 0.0),
+                          jnp.where(template_ok, mask, 0.0), jnp.where(warped_ok, valid, 0.0))
 
 
 def unit_weights(weights: Array) -> Array:

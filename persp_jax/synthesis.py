@@ -45,6 +45,7 @@ from ._checks import (
     broadcast_batch,
     check_bool,
     check_choice,
+    check_concrete,
     check_dtype,
     check_out_shape,
     compute_dtype,
@@ -252,6 +253,7 @@ def check_quad(quad: Real[ArrayLike, "*batch 4 2"] | Sequence, name: str = "quad
     An eager helper for notebooks and scripts (it reads values, so it cannot run under `jit`; use
     `is_degenerate` there).
     """
+    check_concrete(quad, name, "check_quad", "is_degenerate")
     q = np.asarray(as_points(quad, name, 4))
     bad = np.asarray(is_degenerate(q))
     if bad.any():
@@ -437,10 +439,15 @@ def template_corners(out_shape: tuple[SupportsIndex, SupportsIndex], dtype=float
     The destination quad of `rectify` and of the refinement: `quad_to_quad(corners,
     template_corners((h, w)))` maps a quad of an image onto an `(h, w)` template.
 
-    **Returns:** shape `(4, 2)`, `(x, y)` points, in `dtype`.
+    **Returns:** shape `(4, 2)`, `(x, y)` points, in `dtype` (a floating or integer dtype; an
+    integer one too narrow for the corners is a `ValueError`).
     """
     h, w = check_out_shape(out_shape)
-    return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], check_dtype(dtype))
+    d = check_dtype(dtype)
+    if jnp.issubdtype(d, jnp.integer) and max(h, w) - 1 > jnp.iinfo(d).max:
+        raise ValueError(f"`dtype` {d} cannot hold the corners of a {(h, w)} template (up to "
+                         f"{max(h, w) - 1}); use a wider integer or a floating dtype")
+    return jnp.asarray([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], d)
 
 
 def rectangle_to_quad(shape: tuple[int, int], quad: Real[ArrayLike, "*batch 4 2"] | Sequence
@@ -480,8 +487,11 @@ def transform_points(
 
     `[x', y', w']ᵀ = H [x, y, 1]ᵀ`, result `(x'/w', y'/w')`. A point mapped to the line at infinity
     (`|w'|` within rounding of zero, `|w'| ≤ eps·(|H20 x| + |H21 y| + |H22|)`) has no image: it
-    comes back as `(x', y')` undivided, finite, as in kornia, and is flagged by `return_valid`.
-    The sign of `w'` is not checked (a homography is defined up to scale).
+    comes back as `(x', y')` undivided, finite, as in kornia, and is flagged by `return_valid`,
+    as is an image beyond the dtype's range and a NaN point or matrix (not finite). The sign of
+    `w'` is not checked, and the scale of `H` does not matter (a homography is defined up to
+    scale: `H` is brought to a largest entry of its last row in `[0.5, 1)` by a power of two,
+    exactly).
 
     **Arguments:**
     - `homography`: shape `(..., 3, 3)`.
@@ -499,6 +509,17 @@ def transform_points(
     broadcast_batch("homography", h.shape[:-2], "points", p.shape[:-2])
     dtype, out_dtype = compute_dtype(h.dtype, p.dtype)
     h, p = h.astype(dtype), p.astype(dtype)
+    # H scaled by the power of two that brings the largest entry of its last row (the one that
+    # gives w', of the points' own units; of the whole matrix if that row is 0) to [0.5, 1):
+    # exact, it changes no image, and a matrix near the dtype's largest or smallest numbers
+    # would overflow or flush its products to zero (a constant to the derivatives: the images
+    # do not depend on H's scale)
+    magnitudes = jax.lax.stop_gradient(jnp.abs(h))
+    last = jnp.max(magnitudes[..., 2, :], axis=-1)
+    largest = jnp.where(last > 0, last, jnp.max(magnitudes, axis=(-2, -1)))
+    exponent = jnp.where(jnp.isfinite(largest) & (largest > 0), jnp.frexp(largest)[1], 0)
+    unit = jnp.ldexp(jnp.ones_like(largest), -jnp.clip(exponent, -125, 125))[..., None]
+    h = h * unit[..., None]
     x, y = p[..., 0], p[..., 1]
     row = [h[..., i, :, None] for i in range(3)]  # (..., 3, 1): broadcast over the N points
     xp = row[0][..., 0, :] * x + row[0][..., 1, :] * y + row[0][..., 2, :]
@@ -507,8 +528,12 @@ def transform_points(
     w = wx + wy + wz
     magnitude = jnp.abs(wx) + jnp.abs(wy) + jnp.abs(wz)
     valid = jnp.abs(w) > jnp.finfo(dtype).eps * magnitude
-    w_safe = jnp.where(valid, w, 1.0)  # double where: no inf/NaN in the gradient at w = 0
-    out = divide(jnp.stack([xp, yp], axis=-1), w_safe[..., None]).astype(out_dtype)
+    # double where: no inf/NaN in the gradient at w = 0; a point without an image comes back
+    # undivided, in the units of the matrix as given
+    w_safe = jnp.where(valid, w, unit)
+    out = divide(jnp.stack([xp, yp], axis=-1), w_safe[..., None])
+    valid = valid & jnp.all(jnp.isfinite(out), axis=-1)  # an image beyond the dtype's range
+    out = out.astype(out_dtype)
     return (out, valid) if return_valid else out
 
 

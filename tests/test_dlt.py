@@ -354,3 +354,22 @@ def test_check_correspondences_with_valid_checks_its_arguments(src, dst, weights
                                                                  match):
     with pytest.raises(error, match=match):
         pj.check_correspondences(src, dst, weights, valid=valid)
+
+
+def test_weights_near_the_dtype_limits():
+    # only relative weights matter: uniform weights of 1e37 (or 3e38) give the unit weights'
+    # homography, and a finite gradient
+    src, dst = _noisy(np.random.default_rng(11), n=10)
+    src, dst = src.astype(np.float32), dst.astype(np.float32)
+    unit = pj.homography_from_points(src, dst, np.ones(10, np.float32))
+    for scale in (1e37, 3e38, 1e-35):
+        weights = jnp.full(10, scale, jnp.float32)
+        np.testing.assert_allclose(pj.homography_from_points(src, dst, weights), unit, rtol=1e-5,
+                                   atol=1e-7)
+        gradient = jax.grad(lambda w: jnp.sum(pj.homography_from_points(src, dst, w)))(weights)
+        assert np.all(np.isfinite(np.asarray(gradient)))
+
+
+def test_check_correspondences_under_jit_is_a_type_error():
+    with pytest.raises(TypeError, match="`src` is traced"):
+        jax.jit(lambda s: pj.check_correspondences(s, s))(jnp.zeros((5, 2)))

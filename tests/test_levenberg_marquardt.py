@@ -162,3 +162,10 @@ def test_a_start_under_atol_is_kept_unless_stop_at_start_is_false():
     assert stepped.result == optx.RESULTS.successful
     before = float(jnp.max(jnp.abs(start - optimum)))
     assert float(jnp.max(jnp.abs(stepped.value - optimum))) < 0.5 * before
+
+
+@pytest.mark.parametrize("rtol, atol", [(float("nan"), 1e-3), (1e-5, -1.0), ("a", 1e-3),
+                                        (1e-5, float("inf"))])
+def test_bad_tolerances(rtol, atol):
+    with pytest.raises(ValueError, match="`rtol`|`atol`"):
+        NormalEquationsLevenbergMarquardt(rtol=rtol, atol=atol)

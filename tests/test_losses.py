@@ -302,7 +302,8 @@ def test_a_bounded_kernel_lets_outliers_stop_pulling():
     def pull(robust, value):
         v = V.at[0, 0].set(value)
         g = jax.grad(lambda v: jnp.sum(jnp.square(photometric_residuals(
-            T, v, ONES, ONES, loss="ssd", robust=robust, robust_scale=0.5))))(v)
+            T, v, ONES, ONES, loss="ssd", robust=robust,
+            robust_scale=0.5 if robust else None))))(v)
         return abs(float(g[0, 0]))
 
     assert pull("geman_mcclure", 100.0) < 0.1 * pull("geman_mcclure", 5.0)
@@ -364,6 +365,22 @@ def test_degenerate_patches_have_finite_values_and_gradients_in_float32(case, ki
         assert np.all(np.isfinite(np.asarray(g)))
 
 
+@pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])
+def test_non_finite_values_count_as_masked_or_invalid(kind):
+    # a NaN or Inf value (warped or template) takes no part, as an invalid or masked pixel does:
+    # the same residuals as with that pixel's weight 0, and 0 there
+    bad_v, bad_t = V.at[3, 0].set(jnp.inf), T.at[7, 1].set(jnp.nan)
+    got = photometric_residuals(bad_t, bad_v, ONES, ONES, loss=kind, robust="geman_mcclure")
+    expected = photometric_residuals(T, V, ONES.at[7].set(0.0), ONES.at[3].set(0.0), loss=kind,
+                                     robust="geman_mcclure")
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-15)
+
+
+def test_no_pixels_is_an_error():
+    with pytest.raises(ValueError, match="`template`.*at least one pixel"):
+        photometric_residuals(np.zeros((0, 1)), np.zeros((0, 1)), np.zeros(0), np.zeros(0))
+
+
 def test_bad_choice():
     # a ValueError naming the argument; under runtime type checking the Literal annotation's
     # TypeError, naming it too
@@ -386,7 +403,7 @@ def test_gradients_check_grads(kind, robust):
 
     def f(v, valid):
         return photometric_residuals(t, v, jnp.ones(n), valid, loss=kind, robust=robust,
-                                     robust_scale=0.5)
+                                     robust_scale=0.5 if robust else None)
 
     # a small step: the robust kernels bend sharply at the scale, which a 1e-4 step straddles
     check_grads(f, (v, valid), order=1, modes=("fwd", "rev"), eps=1e-6)
@@ -447,8 +464,9 @@ def test_strings_are_aliases_of_the_loss_objects():
     assert as_loss(custom, "auto") is custom
     for name, obj, robust in [("ssd", pj.SSD(), None), ("zncc", pj.ZNCC(), None),
                               ("ssd", pj.SSD(robust=pj.Huber(0.5)), "huber")]:
+        scale = 0.5 if robust else None
         np.testing.assert_array_equal(
-            photometric_residuals(T, V, ONES, ONES, loss=name, robust=robust, robust_scale=0.5),
+            photometric_residuals(T, V, ONES, ONES, loss=name, robust=robust, robust_scale=scale),
             photometric_residuals(T, V, ONES, ONES, loss=obj))
 
 
@@ -493,10 +511,21 @@ def test_bad_loss_objects():
         as_loss(pj.SSD(robust=pj.Huber()), "charbonnier")
     with pytest.raises(ValueError, match="`scale` of Charbonnier"):
         pj.Charbonnier(-1.0)
-    for scale in (0.0, float("inf"), "0.5"):
+    # beyond [1e-6, 1e6] a kernel is a constant or the square in float32, its derivative NaN
+    for scale in (0.0, float("inf"), "0.5", True, 1e-30, 1e9, jnp.ones(2)):
         with pytest.raises(ValueError, match="`scale` of GemanMcClure"):
             pj.GemanMcClure(scale)
-    for ridge in (0.0, -1.0, float("nan"), "0.1"):
+    # NumPy and JAX scalars are numbers (kept as Python floats: the field is static)
+    for scale in (np.float32(0.25), np.int64(2), jnp.asarray(0.5)):
+        assert pj.Huber(scale).scale == float(scale)
+    for scale in (1e-30, 1e9):
+        with pytest.raises(ValueError, match="robust_scale"):
+            as_loss("ssd", "charbonnier", scale)
+    # a scale that no kernel named by a string would use
+    for loss_arg, robust in [("ssd", None), ("zncc", pj.Huber()), (pj.ZNCC(), "auto")]:
+        with pytest.raises(ValueError, match="`robust_scale`.*ignored"):
+            as_loss(loss_arg, robust, 0.3)
+    for ridge in (0.0, -1.0, float("nan"), "0.1", True):
         with pytest.raises(ValueError, match="`ridge` of QuadraticZNCC"):
             pj.QuadraticZNCC(ridge=ridge)
     with pytest.raises(TypeError, match="robust"):

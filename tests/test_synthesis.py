@@ -671,3 +671,30 @@ class TestErrors:
     def test_errors_at_trace_time_under_jit(self):
         with pytest.raises(ValueError, match="`src` must have shape"):
             jax.jit(pj.quad_to_quad)(np.zeros((4, 3)), GOOD)
+
+
+def test_transform_points_ignores_the_matrix_scale_and_flags_what_has_no_finite_image():
+    # a homography is defined up to scale: one near float32's limits maps points as the unit one
+    h = np.array([[1.1, 0.1, 3.0], [0.02, 0.9, -2.0], [1e-3, 2e-4, 1.0]], np.float32)
+    points = np.array([[10.0, 20.0], [1e10, 2.0], [1e-10, 3.0]], np.float32)
+    reference, _ = pj.transform_points(h, points, return_valid=True)
+    for scale in (1e30, 1e35, 1e-30, 1e-33):  # no entry subnormal
+        got, valid = pj.transform_points(h * np.float32(scale), points, return_valid=True)
+        np.testing.assert_allclose(got, reference, rtol=1e-6)
+        assert np.all(np.asarray(valid))
+    # a NaN point, and an image beyond float32's range, are flagged
+    stretch = np.diag([1e30, 1.0, 1.0]).astype(np.float32)
+    _, valid = pj.transform_points(stretch, np.array([[np.nan, 1.0], [1e10, 1.0], [1.0, 1.0]],
+                                                     np.float32), return_valid=True)
+    assert np.asarray(valid).tolist() == [False, False, True]
+
+
+def test_check_quad_under_jit_is_a_type_error():
+    with pytest.raises(TypeError, match="`quad` is traced.*is_degenerate"):
+        jax.jit(pj.check_quad)(jnp.zeros((4, 2)))
+
+
+def test_template_corners_in_a_too_narrow_integer_dtype():
+    with pytest.raises(ValueError, match="`dtype` int8 cannot hold"):
+        pj.template_corners((300, 300), dtype=np.int8)
+    np.testing.assert_array_equal(pj.template_corners((300, 200), dtype=np.int16)[2], [199, 299])
