@@ -349,20 +349,20 @@ _DEGENERATE_PATCHES = {  # template, warped, mask, valid: float32, where underfl
 
 @pytest.mark.parametrize("robust", [None, "geman_mcclure", "charbonnier"])
 @pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])
-@pytest.mark.parametrize("case", list(_DEGENERATE_PATCHES))
-def test_degenerate_patches_have_finite_values_and_gradients_in_float32(case, kind, robust):
+def test_degenerate_patches_have_finite_values_and_gradients_in_float32(kind, robust):
     # flat, black, subnormal, empty or single-pixel patches: the variances sit at their floor,
     # whose powers (the quadratic map's moments) and their derivatives must not underflow
-    args = [jnp.asarray(a, jnp.float32) for a in _DEGENERATE_PATCHES[case]]
-
-    def f(*a):
-        return jnp.sum(jnp.square(photometric_residuals(*a, loss=kind, robust=robust)))
+    @jax.jit
+    def value_and_grads(*a):
+        return jax.value_and_grad(lambda *a: jnp.sum(jnp.square(photometric_residuals(
+            *a, loss=kind, robust=robust))), argnums=(0, 1, 2, 3))(*a)
 
     with jax.enable_x64(False):
-        value, grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1, 2, 3)))(*args)
-    assert np.isfinite(float(value))
-    for g in grads:
-        assert np.all(np.isfinite(np.asarray(g)))
+        for case, arrays in _DEGENERATE_PATCHES.items():
+            value, grads = value_and_grads(*(jnp.asarray(a, jnp.float32) for a in arrays))
+            assert np.isfinite(float(value)), case
+            for g in grads:
+                assert np.all(np.isfinite(np.asarray(g))), case
 
 
 @pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])
