@@ -112,6 +112,16 @@ def finish(m: Mat3, degenerate: Array, eps: float,
     return jnp.where(degenerate[..., None, None], 0.0, divide(h, divisor[..., None, None]))
 
 
+def power_of_two_unit(largest: Array) -> Array:
+    """`2^-e` for `largest = m·2^e`, `m` in `[0.5, 1)` (`frexp`), elementwise: the exact scale that
+    brings `largest` to `[0.5, 1)`; 1 where `largest` is 0 or not finite. `e` is clipped to
+    `[-120, 120]`, so that `2^-e` is finite and normal in float32 (subnormal input included)."""
+    usable = jnp.isfinite(largest) & (largest > 0)
+    exponent = jnp.clip(jnp.where(usable, jnp.frexp(jnp.where(usable, largest, 1.0))[1], 0),
+                        -120, 120)
+    return jnp.ldexp(jnp.ones_like(largest), -exponent)
+
+
 @jax.custom_jvp
 def divide(values: Array, divisor: Array) -> Array:
     """`values / divisor` (non-zero `divisor`, broadcasting), whose derivative is formed as

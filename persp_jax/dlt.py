@@ -64,7 +64,7 @@ from ._checks import (
     compute_dtype,
     widened_call,
 )
-from ._mat3 import Mat3, finish, matmul, unstack
+from ._mat3 import Mat3, finish, matmul, power_of_two_unit, unstack
 
 __all__ = ["check_correspondences", "homography_from_points"]
 
@@ -103,11 +103,7 @@ def _hartley(points: Array, weights: Array, total: Array
     scaled by a power of two (exact) that brings the largest coordinate to `[0.5, 1)`: a sum of
     squares of coordinates beyond ~1e19 would overflow float32 (and its gradient be NaN).
     """
-    largest = jax.lax.stop_gradient(jnp.max(jnp.abs(points), axis=(-2, -1)))
-    # frexp's exponent e has largest = m·2^e, m in [0.5, 1); 0 for 0. Clipped so that 2^-e is
-    # finite for subnormal input in float32.
-    exponent = jnp.clip(jnp.frexp(largest)[1], -120, 120)
-    unit = jnp.ldexp(jnp.ones_like(largest), -exponent)  # 2^-e
+    unit = power_of_two_unit(jax.lax.stop_gradient(jnp.max(jnp.abs(points), axis=(-2, -1))))
     scaled = points * unit[..., None, None]
     centre = jnp.sum(weights[..., None] * scaled, axis=-2) / total[..., None]
     centred = scaled - centre[..., None, :]
@@ -215,9 +211,7 @@ def _fit(src: Array, dst: Array, weights: Array, eps: float) -> tuple[Array, _Di
     # only relative weights matter: scaled exactly by the power of two that brings the largest
     # to [0.5, 1), so that the moments' sums (and their derivatives) neither overflow nor
     # underflow for weights near the dtype's limits
-    largest = jax.lax.stop_gradient(jnp.max(weights, axis=-1))
-    exponent = jnp.where(largest > 0, jnp.frexp(largest)[1], 0)
-    weights = weights * jnp.ldexp(jnp.ones_like(largest), -jnp.clip(exponent, -125, 125))[
+    weights = weights * power_of_two_unit(jax.lax.stop_gradient(jnp.max(weights, axis=-1)))[
         ..., None]
     frame = normalised_frame(src, dst, weights)
     h, undetermined = _solve(frame, weights, eps)

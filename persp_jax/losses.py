@@ -88,17 +88,13 @@ _SCALE_RANGE = (1e-6, 1e6)
 
 
 def _number(value):
-    """A real scalar (a Python or NumPy number, or a concrete 0-d array; not a bool) as a Python
-    float; anything else as it is, for the check that follows to refuse: the options of the
-    kernels and losses are static (hashable) fields."""
-    if isinstance(value, (bool, np.bool_)) or isinstance(value, jax.core.Tracer):
+    """`value` as a Python float where `check_real` reads it as a finite real number (a Python
+    or NumPy number, or a concrete 0-d array; not a bool); anything else as it is, for the
+    field's check to refuse: the options of the kernels and losses are static (hashable)."""
+    try:
+        return check_real(value, "value")
+    except ValueError:
         return value
-    if isinstance(value, (int, float, np.integer, np.floating)) or (
-            isinstance(value, (np.ndarray, jax.Array)) and value.ndim == 0
-            and jnp.issubdtype(value.dtype, jnp.number)
-            and not jnp.issubdtype(value.dtype, jnp.complexfloating)):
-        return float(value)
-    return value
 
 
 class AbstractRobust(eqx.Module):
@@ -659,7 +655,8 @@ def as_loss(loss: str | AbstractLoss = "ssd",
 
     **Raises:** `ValueError` for an unknown name, `TypeError` for an object of another type (both
     listing the choices), `ValueError` for a robust kernel that cannot apply (a loss of your own,
-    or a built-in loss that already has one) and for a `robust_scale` that is not positive.
+    or a built-in loss that already has one) and for a `robust_scale` outside `[1e-6, 1e6]` or
+    one that would be ignored.
     """
     if robust_scale is not None:
         robust_scale = check_real(robust_scale, "robust_scale", low=_SCALE_RANGE[0],

@@ -61,6 +61,7 @@ from ._mat3 import (
     finish,
     matmul,
     mul,
+    power_of_two_unit,
     stack,
     unstack,
 )
@@ -516,9 +517,8 @@ def transform_points(
     # do not depend on H's scale)
     magnitudes = jax.lax.stop_gradient(jnp.abs(h))
     last = jnp.max(magnitudes[..., 2, :], axis=-1)
-    largest = jnp.where(last > 0, last, jnp.max(magnitudes, axis=(-2, -1)))
-    exponent = jnp.where(jnp.isfinite(largest) & (largest > 0), jnp.frexp(largest)[1], 0)
-    unit = jnp.ldexp(jnp.ones_like(largest), -jnp.clip(exponent, -125, 125))[..., None]
+    unit = power_of_two_unit(jnp.where(last > 0, last, jnp.max(magnitudes, axis=(-2, -1))))[
+        ..., None]
     h = h * unit[..., None]
     x, y = p[..., 0], p[..., 1]
     row = [h[..., i, :, None] for i in range(3)]  # (..., 3, 1): broadcast over the N points

@@ -125,8 +125,8 @@ def test_flat_inputs_give_finite_losses_and_gradients_in_float32():
 
 def test_defaults_find_templates_under_a_flat_occluder():
     # the same white patch with the default loss: the ZNCC's statistics, which the patch shifts
-    # and widens, are reweighted until the weights settle (a fixed two passes left 4.9 px from
-    # the first of these starts and 0.25-0.38 px from the others)
+    # and widens, are reweighted until the weights settle (a fixed two passes failed the first
+    # of these starts)
     occluded = TEMPLATE.copy()
     occluded[:29, :29] = 1.0
     for seed in range(3, 9):
