@@ -17,7 +17,7 @@ own colour. Output images are 8-bit, in the format their extension names.
 Exit status:
 - 0 on success;
 - 1 when `align` could not read or align some images (each is reported on stderr and skipped,
-  the others' results are written) or a refinement did not converge, or when the demo's refined
+  the others' results are written) or a refinement failed, or when the demo's refined
   corners are not within 1 px of the truth;
 - 2 for bad input (a missing or unreadable file, malformed corners, a degenerate or non-convex
   quad, a `rectify` quad wholly outside its image, an output that would overwrite an input, a
@@ -663,7 +663,7 @@ def cmd_align(args) -> int:
         }
         records.append(record)
         if not args.json:
-            flag = "" if success else "  [did not converge: corners left at the start]"
+            flag = "" if success else "  [refinement failed: corners left at the start]"
             line = (f"{path}: {_format_corners(refined)}  (loss {record['initial_loss']:.4g}"
                     f" -> {record['loss']:.4g}, {sum(record['num_steps'])} steps){flag}")
             if bar is not None:

@@ -75,6 +75,11 @@ _COARSE_TOLERANCE_FACTOR = 100.0
 # they took more steps at any looser factor, and the batched refinement (then stepped in
 # lockstep, waiting for its slowest item) took longer.
 _COARSE_NORM = optx.max_norm
+# The corners count as determined by the data when the smallest eigenvalue of the finest level's
+# Gauss–Newton matrix `JᵀJ` at the result exceeds this fraction of its largest (`_determined`).
+# Rounding leaves a direction the data do not see at ~1e-7 of the largest eigenvalue in float32
+# (~1e-15 in float64); textured photographs give 1e-4 and more.
+_DETERMINED_RATIO = {jnp.dtype(jnp.float32): 1e-6, jnp.dtype(jnp.float64): 1e-12}
 
 
 class RefineResult(eqx.Module):
@@ -89,8 +94,10 @@ class RefineResult(eqx.Module):
     - `success`: the finest level's solve converged, the result is finite, not worse than the
       start, at least `min_coverage` of the template lies inside the image, and the refined quad
       is convex with the start's orientation (a quad that is not convex puts part of the
-      template behind the camera; the other orientation mirrors it). False means `corners` are
-      exactly the initial corners.
+      template behind the camera; the other orientation mirrors it), and the data determine the
+      corners there (the finest level's Gauss–Newton matrix has full rank: not so on a flat
+      image, or for a template of stripes or of one straight edge, which some moves of the
+      corners leave unchanged). False means `corners` are exactly the initial corners.
     - `num_steps`: solver steps per level, coarsest first: `(levels,)` (with `wide_basin`,
       those of the path kept).
     - `level_success`: whether each of those solves reported success, same shape.
@@ -270,6 +277,17 @@ def _fits(residual: LevelResidual, data, quads: Array) -> tuple[Array, Array]:
     return losses / jnp.maximum(coverages, 1e-12), coverages
 
 
+def _determined(jtj: Array) -> Array:
+    """Whether the Gauss–Newton matrix `JᵀJ` `(8, 8)` of the residuals w.r.t. the corners has
+    full rank to working precision: `()` bool. Its eigenvectors are the directions in which the
+    corners can move, its eigenvalues how much the residuals change along them; one near zero
+    relative to the largest is a move the data do not see (a flat image, a template of a
+    straight edge or of stripes, the aperture problem), and the corners are not determined."""
+    eigenvalues = jnp.linalg.eigvalsh(jtj)
+    ratio = _DETERMINED_RATIO.get(jtj.dtype, _DETERMINED_RATIO[jnp.dtype(jnp.float32)])
+    return jnp.all(jnp.isfinite(eigenvalues)) & (eigenvalues[0] > ratio * eigenvalues[-1])
+
+
 def _refine(template, image, corners, mask, solver, coarse_solver, options: _Options
             ) -> RefineResult:
     # the conversions happen here, compiled, rather than as eager operations in
@@ -404,8 +422,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     # one test decides both the flag and the corners: a refinement that is not a success keeps
     # its start exactly (a finest solve that did not converge may have wandered to a collapsed
     # quad whose loss is still below the start's)
+    # whether the data determine the result: the finest level's normal equations there (the
+    # flag carries no derivative)
+    jtj = residual.normal_equations(*jax.lax.stop_gradient((y, data)))[1]
     success = (level_success[-1] & jnp.isfinite(loss) & (loss <= initial_loss)
-               & (coverages[1] >= options.min_coverage) & _keeps_the_view(y, corners))
+               & (coverages[1] >= options.min_coverage) & _keeps_the_view(y, corners)
+               & _determined(jtj))
     refined = jnp.where(success, y, corners)
     return RefineResult(
         corners=refined,
@@ -538,9 +560,10 @@ def refine_corners(
     **Returns:** a `RefineResult`. A failed refinement keeps its start: `success` is False
     exactly when the finest level's solve did not converge (within `max_steps`), or ended
     non-finite, with a higher loss than the start's, with the template (mostly) outside the
-    image, or at a quad that is not convex with the start's orientation (part of the template
-    behind the camera, or mirrored); then `corners` are the initial ones, exactly (alone and
-    under `jax.vmap`), and
+    image, at a quad that is not convex with the start's orientation (part of the template
+    behind the camera, or mirrored), or where the data do not determine the corners (a move of
+    them that changes no residual: a flat image, a template of stripes or of a straight edge);
+    then `corners` are the initial ones, exactly (alone and under `jax.vmap`), and
     `loss` is `initial_loss`. An iterate the solver left unconverged is never returned, however
     low its loss (it may be a collapsed quad). Every field is finite for finite inputs, including a
     template wholly outside the image.

@@ -428,6 +428,30 @@ def test_template_outside_image():
     assert float(r.coverage) == 0.0
 
 
+def test_corners_the_data_do_not_determine_are_a_failure():
+    # a black image, a flat grey one, and templates of vertical stripes and of one vertical
+    # edge in images of the same (moving a corner up or down changes nothing): the solves
+    # converge, but not to corners the data determine. Each is a failure that keeps its start,
+    # alone and under vmap; the photograph beside them is found.
+    x = np.arange(IMAGE.shape[1], dtype=np.float32)
+    stripes = np.tile(0.5 + 0.4 * np.sin(x / 3.0), (IMAGE.shape[0], 1))
+    edge = np.tile(np.where(x > X0 + 30.5, 0.8, 0.2).astype(np.float32), (IMAGE.shape[0], 1))
+    cut = (slice(Y0, Y0 + S), slice(X0, X0 + S))
+    templates = np.stack([TEMPLATE, TEMPLATE, stripes[cut], edge[cut], TEMPLATE])
+    images = np.stack([np.zeros_like(IMAGE), np.full_like(IMAGE, 0.3), stripes, edge, IMAGE])
+    c0 = starts(1, 1.0, seed=3)[0]
+    batched = jax.vmap(lambda t, i: refine_corners(t, i, c0))(templates, images)
+    np.testing.assert_array_equal(np.asarray(batched.success), [False] * 4 + [True])
+    np.testing.assert_array_equal(np.asarray(batched.corners[:4]), np.broadcast_to(c0, (4, 4, 2)))
+    assert corner_error(batched.corners[4]) < 0.05
+    for leaf in jax.tree.leaves(batched):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    alone = refine_corners(stripes[cut], stripes, c0)
+    assert not bool(alone.success)
+    np.testing.assert_array_equal(np.asarray(alone.corners), c0)
+    assert float(alone.loss) == float(alone.initial_loss)
+
+
 def test_never_worse_than_the_start():
     # a gradient descent with an absurd learning rate throws the corners far away
     wild = optx.GradientDescent(learning_rate=1e4, rtol=1e-5, atol=1e-5)
