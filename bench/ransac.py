@@ -8,7 +8,8 @@ image rectangle's four corners is under 2 px. Ours is also compared with `USAC_M
 trial: the geometric mean of the ratio of the two errors, the standard error of its log, and the
 fraction of trials where ours is lower. Times: medians over the trials, one pair at a time
 (ours jitted and compiled; each trial's time the least of REPEATS calls, for every method but
-kornia), and ours in a vmapped batch of BATCH pairs padded to one N (the median of 3 calls).
+kornia), and ours in a vmapped batch of BATCH pairs padded to one N (the least of REPEATS calls
+after the one that compiles it, as for the single calls).
 kornia runs on the first KORNIA_TRIALS trials of each setting only (it is slow).
 
     python bench/ransac.py            # full
@@ -149,12 +150,6 @@ def ours_factory(n_pad):
     return run
 
 
-def timed(fn, *args):
-    t = time.perf_counter()
-    out = fn(*args)
-    return out, time.perf_counter() - t
-
-
 def batched_time(trials, n_pad):
     """Seconds per pair of ours vmapped over BATCH trials padded to n_pad (repeated to fill)."""
     padded = [pad(s, d, n_pad) for s, d, _, _ in trials]
@@ -162,8 +157,7 @@ def batched_time(trials, n_pad):
     s, d, v = (np.stack(x) for x in zip(*padded, strict=True))
     keys = jax.random.split(jax.random.key(1), BATCH)
     jax.block_until_ready(_OURS_BATCH(s, d, keys, v))
-    return [timed(lambda: jax.block_until_ready(_OURS_BATCH(s, d, keys, v)))[1] / BATCH
-            for _ in range(3)]
+    return fastest(lambda: jax.block_until_ready(_OURS_BATCH(s, d, keys, v)))[1] / BATCH
 
 
 def evaluate(trials, n_pad, label, rows):
@@ -196,7 +190,7 @@ def evaluate(trials, n_pad, label, rows):
             both = np.isfinite(e) & np.isfinite(magsac) & (magsac > 0)
             log_ratio = np.log(e[both] / magsac[both])
             spread = log_ratio.std() / np.sqrt(max(len(log_ratio) - 1, 1))
-            extra = (f"  batched {np.median(batch_t) * 1e3:7.3f} ms/pair  err/MAGSAC "
+            extra = (f"  batched {batch_t * 1e3:7.3f} ms/pair  err/MAGSAC "
                      f"{np.exp(log_ratio.mean()):5.3f} (±{spread:.3f} in log) "
                      f"lower in {np.mean(e[both] < magsac[both]):4.2f}")
         print(f"{label:28s} {m:12s} success {np.mean(e < 2):5.2f}  median err "
