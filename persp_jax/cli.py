@@ -583,6 +583,9 @@ def cmd_rectify(args) -> int:
         raise InputError(f"--corners: the quad lies wholly outside the {width}x{height} image "
                          f"{args.image}, so the output would be blank")
     out_w, out_h = args.size if args.size is not None else infer_size(args.corners)
+    if min(out_w, out_h) < 2:  # as `--size`: a 1-pixel side has no corners to map the quad to
+        raise InputError(f"--corners: the quad spans under 2 pixels ({out_w}x{out_h}), too small "
+                         "to infer an output size from; give one with --size WxH")
     _check_memory(args, f"rectifying {args.image} to {out_w}x{out_h}",
                   _image_bytes(width * height, channels, _BYTES_PER_INPUT_VALUE)
                   + _image_bytes(out_w * out_h, channels, _BYTES_PER_OUTPUT_VALUE))

@@ -226,6 +226,8 @@ CORNERS = "20,10 100,15 110,100 10,90"
                  id="huge-size"),
     pytest.param(["inputs/page.png", "--corners", "0,0 1e6,0 1e6,1e6 0,1e6"],
                  id="huge-inferred-size"),
+    pytest.param(["inputs/page.png", "--corners", "0,0 1e-6,0 1e-6,1e-6 0,1e-6"],
+                 id="sub-pixel-inferred-size"),
     pytest.param(["inputs/page.png", "--corners", CORNERS, "--mode", "lanczos"], id="bad-mode"),
     pytest.param(["inputs/page.png"], id="no-corners"),
     pytest.param(["inputs/page.png", "--corners", "1e39,1 2,2 3,3 4,4"], id="overflowing-corner"),
