@@ -284,7 +284,7 @@ def _determined(jtj: Array) -> Array:
     relative to the largest is a move the data do not see (a flat image, a template of a
     straight edge or of stripes, the aperture problem), and the corners are not determined."""
     eigenvalues = jnp.linalg.eigvalsh(jtj)
-    ratio = _DETERMINED_RATIO.get(jtj.dtype, _DETERMINED_RATIO[jnp.dtype(jnp.float32)])
+    ratio = _DETERMINED_RATIO[jtj.dtype]  # the refinement computes in float32 or float64
     return jnp.all(jnp.isfinite(eigenvalues)) & (eigenvalues[0] > ratio * eigenvalues[-1])
 
 
@@ -419,12 +419,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         jnp.stack([corners, y]), data)
     initial_loss, loss = losses[0], losses[1]
-    # one test decides both the flag and the corners: a refinement that is not a success keeps
-    # its start exactly (a finest solve that did not converge may have wandered to a collapsed
-    # quad whose loss is still below the start's)
     # whether the data determine the result: the finest level's normal equations there (the
     # flag carries no derivative)
     jtj = residual.normal_equations(*jax.lax.stop_gradient((y, data)))[1]
+    # one test decides both the flag and the corners: a refinement that is not a success keeps
+    # its start exactly (a finest solve that did not converge may have wandered to a collapsed
+    # quad whose loss is still below the start's)
     success = (level_success[-1] & jnp.isfinite(loss) & (loss <= initial_loss)
                & (coverages[1] >= options.min_coverage) & _keeps_the_view(y, corners)
                & _determined(jtj))
