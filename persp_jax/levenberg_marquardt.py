@@ -83,6 +83,13 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     already under `atol` is returned as it is, however far from the optimum its small residuals
     still leave it. With False the solve takes at least one step.
 
+    `stop_at_rejection`: whether the test also applies to a rejected step (then the solve ends
+    at the last accepted point). optimistix applies it to accepted steps only (False). A
+    rejected step that is already under the tolerances says that the loss cannot tell so small a
+    step from rounding or from the kinks of a noisy image's interpolant; every step after it
+    would be smaller still (a rejection only raises the damping) until one is accepted, so
+    those steps cannot move the result beyond the tolerances either, and True skips them.
+
     The normal equations: from `options["normal_equations"]`, when given, a function
     `(y, args, needed) -> (residuals, JᵀJ, Jᵀr)` of the same residuals as `fn` (the same
     pytree) with `J` their Jacobian w.r.t. the flattened `y`, where `needed(residuals)` (a `()`
@@ -90,6 +97,10 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     one, and they may then be anything finite (zeros), left unformed. Otherwise they come from
     `fn`'s Jacobian, one JVP per coordinate of `y`. Only `fn` itself is differentiated, by the
     adjoint of `optimistix.least_squares`.
+
+    When the solve ends, the state's `jtj` is `JᵀJ` at the last point where it was formed (at
+    most one converged step from the result): what `refine_corners` reads to tell whether the
+    data determine the result.
 
     Everything is computed in the residuals' dtype.
     """
@@ -99,6 +110,7 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     norm: Callable[[PyTree], Array] = optx.rms_norm
     search: optx.ClassicalTrustRegion = optx.ClassicalTrustRegion()
     stop_at_start: bool = eqx.field(default=True, static=True)
+    stop_at_rejection: bool = eqx.field(default=False, static=True)
 
     def __check_init__(self):
         for name in ("rtol", "atol"):
@@ -138,9 +150,10 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                     & ~state.first_step)
             residual_diff = jax.tree.map(jnp.subtract, residual, state.residual)
             testable = ~state.first_step if not self.stop_at_start else True
-            terminate = accept & testable & _cauchy_converged(self.rtol, self.atol, self.norm,
-                                                   state.y_eval, y_diff, residual, residual_diff)
-            return loss, accept, good, terminate
+            small = _cauchy_converged(self.rtol, self.atol, self.norm, state.y_eval, y_diff,
+                                      residual, residual_diff)
+            tested = True if self.stop_at_rejection else accept
+            return loss, accept, good, tested & testable & small
 
         normal_equations = (options or {}).get("normal_equations")
         if normal_equations is None:
@@ -158,6 +171,11 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                     f"`options['normal_equations']` must return (residuals, JᵀJ, Jᵀr) with JᵀJ "
                     f"of shape ({n}, {n}) and Jᵀr of shape ({n},) for the {n} coordinates of "
                     f"`y`, got shapes {jnp.shape(jtj)} and {jnp.shape(jtr)}")
+            # unformed ones (the last step's) leave the state's: its `jtj` is then the last
+            # linearisation, which `refine_corners` reads at the end
+            formed = needed(residual)
+            jtj, jtr = (jnp.where(formed, new, old) for new, old in
+                        ((jtj, state.jtj), (jtr, state.jtr)))
         # its residuals unused (XLA drops them); without an aux (the refinement's residual),
         # not traced at all: a whole residual more to trace and lower at every solve site
         aux = fn(state.y_eval, args)[1] if jax.tree.leaves(state.aux) else state.aux

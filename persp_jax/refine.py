@@ -76,7 +76,8 @@ _COARSE_TOLERANCE_FACTOR = 100.0
 # lockstep, waiting for its slowest item) took longer.
 _COARSE_NORM = optx.max_norm
 # The corners count as determined by the data when the smallest eigenvalue of the finest level's
-# Gauss–Newton matrix `JᵀJ` at the result exceeds this fraction of its largest (`_determined`).
+# Gauss–Newton matrix `JᵀJ` at (or one converged step from) the result exceeds this fraction of
+# its largest (`_determined`).
 # Rounding leaves a direction the data do not see at ~1e-7 of the largest eigenvalue in float32
 # (~1e-15 in float64); textured photographs give 1e-4 and more.
 _DETERMINED_RATIO = {jnp.dtype(jnp.float32): 1e-6, jnp.dtype(jnp.float64): 1e-12}
@@ -205,6 +206,11 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | N
     an RMS residual under `atol` as it is: on a clean image a start that a coarser level left
     ~0.01 px from the optimum. (The coarser levels' solvers, whose only job is to bring the
     corners into the next level's basin, keep optimistix's test there.)
+    The test also ends the solve at a rejected step already under the tolerances
+    (`stop_at_rejection=True`; optimistix tests accepted steps only): near the optimum of a noisy
+    image the loss cannot tell such steps apart from the kinks of the bilinear interpolant, and
+    the solver took 2-4 more ever smaller steps (each rejected but the last) before it stopped
+    within the same tolerances.
     Cached, so that the same arguments give the same object and no recompilation.
     """
     dtype = jnp.dtype(dtype)
@@ -215,6 +221,7 @@ def default_solver(dtype=jnp.float32, rtol: float | None = None, atol: float | N
         atol=default_atol if atol is None else float(atol),
         norm=norm,
         stop_at_start=bool(stop_at_start),
+        stop_at_rejection=True,
     )
 
 
@@ -352,7 +359,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
 
     def solve(residual, data, y, level_solver):
         """One level's solve from level-0 corners `y`: the new corners (level 0), its step
-        count and success."""
+        count, success and, with the default solver, its last normal matrix (else None)."""
         # the residual's own normal equations, for the solver that steps from them
         solver_options = ({"normal_equations": residual.normal_equations}
                           if isinstance(level_solver, NormalEquationsLevenbergMarquardt) else None)
@@ -362,7 +369,9 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         finite = jnp.all(jnp.isfinite(sol.value))
         # double where: a non-finite iterate never reaches the next level (nor its gradient)
         y = jnp.where(finite, from_level(jnp.where(finite, sol.value, 0.0), residual.level), y)
-        return y, sol.stats["num_steps"], (sol.result == optx.RESULTS.successful) & finite
+        jtj = (sol.state.jtj if isinstance(level_solver, NormalEquationsLevenbergMarquardt)
+               else None)
+        return y, sol.stats["num_steps"], (sol.result == optx.RESULTS.successful) & finite, jtj
 
     # both `wide_basin` paths' solves of a level at once: one solve to compile
     solve_paths = jax.vmap(solve, in_axes=(None, None, 0, None))
@@ -383,12 +392,12 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                         else coarse_solver)
         residual, data = problem(stage)
         if extra and k < choose_at:
-            paths, steps_two, ok_two = solve_paths(residual, data, paths, level_solver)
+            paths, steps_two, ok_two, _ = solve_paths(residual, data, paths, level_solver)
             path_ok = path_ok & ok_two
             y, steps, ok = paths[0], steps_two[0], ok_two[0]
         elif extra and k == choose_at:
             def both(paths, path_ok, residual=residual, data=data, level_solver=level_solver):
-                paths, steps_two, ok_two = solve_paths(residual, data, paths, level_solver)
+                paths, steps_two, ok_two, _ = solve_paths(residual, data, paths, level_solver)
                 fits, coverages = _fits(residual, data, paths)
                 take = (path_ok[1] & ok_two[1] & (coverages[1] >= options.min_coverage)
                         & _keeps_the_view(paths[1], corners)
@@ -397,7 +406,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                 return paths[pick], steps_two[pick], ok_two[pick]
 
             def direct(paths, path_ok, residual=residual, data=data, level_solver=level_solver):
-                return solve(residual, data, paths[0], level_solver)
+                return solve(residual, data, paths[0], level_solver)[:3]
 
             # paths that met (within a pixel of the level before) are one: solved once, so
             # a start near its optimum pays little for the second path
@@ -410,7 +419,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                 # corners instead when it fits them better
                 fits, _ = _fits(residual, data, jnp.stack([y, corners]))
                 y = jnp.where(jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]), corners, y)
-            y, steps, ok = solve(residual, data, y, level_solver)
+            y, steps, ok, jtj = solve(residual, data, y, level_solver)
         num_steps.append(steps)
         level_success.append(ok)
 
@@ -419,9 +428,10 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         jnp.stack([corners, y]), data)
     initial_loss, loss = losses[0], losses[1]
-    # whether the data determine the result: the finest level's normal equations there (the
-    # flag carries no derivative)
-    jtj = residual.normal_equations(*jax.lax.stop_gradient((y, data)))[1]
+    # whether the data determine the result: the finest level's normal matrix there (the flag
+    # carries no derivative); the default solver's last one, else formed at the result
+    jtj = (residual.normal_equations(*jax.lax.stop_gradient((y, data)))[1] if jtj is None
+           else jax.lax.stop_gradient(jtj))
     # one test decides both the flag and the corners: a refinement that is not a success keeps
     # its start exactly (a finest solve that did not converge may have wandered to a collapsed
     # quad whose loss is still below the start's)

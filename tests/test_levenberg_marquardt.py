@@ -1,6 +1,7 @@
 """`NormalEquationsLevenbergMarquardt` takes optimistix's `LevenbergMarquardt` iterates: on a
 generic problem (its normal equations from the Jacobian, or given), on pytrees, on the
 refinement's residual; it keeps float32 problems float32; and only `fn` is differentiated.
+`stop_at_rejection` skips only rejected steps under the tolerances.
 """
 
 import jax
@@ -145,6 +146,35 @@ def test_refinement_matches_optimistix_levenberg_marquardt():
     np.testing.assert_allclose(ours.corners, theirs.corners, rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(ours.num_steps, theirs.num_steps)
     assert bool(ours.success) and float(np.max(np.abs(ours.corners - true))) < 1e-4
+
+
+def rippled_residuals(p, data):
+    # a ripple that the derivatives do not see, as the kinks of a noisy image's interpolant:
+    # near the optimum, steps under the tolerances are rejected
+    ripple = 1e-4 * jnp.sin(1e4 * jax.lax.stop_gradient(p).sum())
+    return curve_residuals(p, data) + ripple
+
+
+@pytest.mark.parametrize("tol", [1e-4, 1e-6])
+def test_stop_at_rejection_ends_a_rejected_step_under_the_tolerances(tol):
+    tested = solve(NormalEquationsLevenbergMarquardt(tol, tol), rippled_residuals, max_steps=200)
+    stopped = solve(NormalEquationsLevenbergMarquardt(tol, tol, stop_at_rejection=True),
+                    rippled_residuals, max_steps=200)
+    assert tested.result == optx.RESULTS.successful == stopped.result
+    # the steps it skips were all rejected: the same point, within the tolerances
+    np.testing.assert_allclose(stopped.value, tested.value, rtol=tol, atol=tol)
+    assert int(stopped.stats["num_steps"]) < int(tested.stats["num_steps"]) - 5
+
+
+@pytest.mark.parametrize("tol", [1e-4, 1e-8, 1e-10])
+def test_stop_at_rejection_changes_nothing_but_the_rejected_steps(tol):
+    # a smooth problem: the same iterates where no step under the tolerances is rejected; at
+    # 1e-10 the last steps are at float64's rounding and 12 of them are rejected ones
+    tested = solve(NormalEquationsLevenbergMarquardt(tol, tol))
+    stopped = solve(NormalEquationsLevenbergMarquardt(tol, tol, stop_at_rejection=True))
+    np.testing.assert_allclose(stopped.value, tested.value, rtol=0, atol=tol * 1e-4)
+    steps = int(stopped.stats["num_steps"]), int(tested.stats["num_steps"])
+    assert steps[0] == steps[1] if tol > 1e-10 else steps[0] < steps[1]
 
 
 def test_a_start_under_atol_is_kept_unless_stop_at_start_is_false():
