@@ -69,8 +69,11 @@ LOSSES: tuple[str, ...] = get_args(LossName)
 ROBUST: tuple[str | None, ...] = (None, *get_args(RobustName))
 
 # A standard deviation never counts as smaller than this fraction of the root mean square of the
-# values (nor than the absolute floor below): a flat or empty patch gets finite normalised errors.
+# values (nor than the floor below): a flat or empty patch gets finite normalised errors.
 _STD_REL_FLOOR = 1e-6
+# ... nor than this, in units of the values' largest deviation from their shift (the scale of
+# `_shift_and_scale`; a flat patch has none, and its unit is 1): a scale of the values, as
+# images of values near 1e-20, changes no normalised error.
 _STD_ABS_FLOOR = 1e-12
 # The least variance, in `_shift_and_scale`'s units, that `QuadraticZNCC`'s higher moments are
 # divided by (see there).
@@ -266,25 +269,31 @@ def _shift_and_scale(values: Array, weights: Array) -> tuple[Array, Array]:
     image, would otherwise cancel the variance away; where the subset weighs nothing, its plain
     mean), `scale` the power of two nearest their largest deviation from it (squares of values
     near 1e20, or 1e-25, would overflow or underflow float32). Both are constants to the
-    derivatives (the moments do not depend on them); powers of two keep the scaling exact.
+    derivatives (the moments do not depend on them).
+    Finite for any finite values, up to float32's largest.
     """
     stride = max(1, values.shape[0] // _SHIFT_SAMPLES)
     subset = jax.lax.stop_gradient(values[::stride])
     w = jax.lax.stop_gradient(weights[::stride])[:, None]
     w = jnp.where(jnp.sum(w) > 0, w, 1.0)
     counted = w > 0
-    shift = jnp.sum(jnp.where(counted, w * subset, 0.0), axis=0) / jnp.sum(w)
+    # the weights normalised before the sum: a sum of values near float32's largest (3e38)
+    # would overflow
+    shift = jnp.sum(jnp.where(counted, (w / jnp.sum(w)) * subset, 0.0), axis=0)
     largest = jnp.max(jnp.where(counted, jnp.abs(subset - shift), 0.0), axis=0)
-    # (a flat subset, or one that overflows: no scaling)
+    # (a flat subset, or one that overflows: no scaling); the exponent kept where the scale's
+    # reciprocal is a normal number (XLA may divide by the scale as a product with it, and a
+    # subnormal one is flushed to 0)
     usable = (largest > 0) & jnp.isfinite(largest)
-    return shift, jnp.exp2(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))))
+    exponent = jnp.clip(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))), -125.0, 125.0)
+    return shift, jnp.exp2(exponent)
 
 
 def _variance_floor(mean_square: Array, shift: Array, scale: Array) -> Array:
     """The least variance of values whose scaled second moment about `shift` is `mean_square`
     (`_STD_REL_FLOOR`, `_STD_ABS_FLOOR`), in the scaled units of `_shift_and_scale`."""
     return (jnp.square(_STD_REL_FLOOR) * (mean_square + jnp.square(shift / scale))
-            + jnp.square(_STD_ABS_FLOOR / scale))
+            + jnp.square(_STD_ABS_FLOOR))
 
 
 def _weighted_stats(values: ArrayLike, w2: ArrayLike, total: ArrayLike) -> tuple[Array, Array]:

@@ -584,7 +584,10 @@ def refine_corners(
     as masked out. The result and its gradients stay finite.
 
     **Dtypes:** computed in the promoted dtype of the inputs (integer images: the default float
-    dtype; float16/bfloat16: float32), which is also the result's.
+    dtype; float16/bfloat16: float32), which is also the result's. The built-in losses do not
+    change with a common scale of template and image: in float32 the same corners are found
+    for values up to float32's largest (3.4e38) and down to about 1e-18 (below, the normalised
+    errors' derivatives underflow: the solve does not converge and the start is kept).
 
     **Batches:** under `jax.vmap`, when JAX runs on a single CPU device, every level's solve
     loops over the batch, each item taking its own number of steps; on a GPU or several

@@ -123,6 +123,29 @@ def test_flat_inputs_give_finite_losses_and_gradients_in_float32():
             assert np.all(np.isfinite(np.asarray(gradient)))
 
 
+def test_images_of_any_finite_scale_give_the_same_corners_in_float32():
+    # the built-in losses do not change with a scale of both images; values up to float32's
+    # largest (3.4e38) once overflowed the statistics' sums (loss NaN, success False)
+    start = starts(1, 1.0, seed=4)[0]
+    refine = jax.jit(lambda template, image, corners: refine_corners(template, image, corners))
+    with jax.enable_x64(False):
+        reference = refine(TEMPLATE, IMAGE, start)
+        assert bool(reference.success) and corner_error(reference.corners) < 0.01
+        for scale in (1e-20, 1e-10, 1e20, 1e37, 1e38, np.finfo(np.float32).max):
+            result = refine(TEMPLATE * np.float32(scale), IMAGE * np.float32(scale), start)
+            fields = jax.tree.leaves(result)
+            assert all(np.all(np.isfinite(np.asarray(f))) for f in fields), scale
+            np.testing.assert_allclose(result.initial_loss, reference.initial_loss, rtol=1e-3)
+            if scale < 1e-15:
+                # the loss, but not yet its derivatives, holds at such scales: the solve does not
+                # converge, and the start is kept (it was a success at the start)
+                assert not bool(result.success)
+                np.testing.assert_array_equal(result.corners, start)
+                continue
+            assert bool(result.success), scale
+            np.testing.assert_allclose(result.corners, reference.corners, atol=5e-3)
+
+
 def test_defaults_find_templates_under_a_flat_occluder():
     # the same white patch with the default loss: the ZNCC's statistics, which the patch shifts
     # and widens, are reweighted until the weights settle (a fixed two passes failed the first
