@@ -171,11 +171,6 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                     f"`options['normal_equations']` must return (residuals, JᵀJ, Jᵀr) with JᵀJ "
                     f"of shape ({n}, {n}) and Jᵀr of shape ({n},) for the {n} coordinates of "
                     f"`y`, got shapes {jnp.shape(jtj)} and {jnp.shape(jtr)}")
-            # unformed ones (the last step's) leave the state's: its `jtj` is then the last
-            # linearisation, which `refine_corners` reads at the end
-            formed = needed(residual)
-            jtj, jtr = (jnp.where(formed, new, old) for new, old in
-                        ((jtj, state.jtj), (jtr, state.jtr)))
         # its residuals unused (XLA drops them); without an aux (the refinement's residual),
         # not traced at all: a whole residual more to trace and lower at every solve site
         aux = fn(state.y_eval, args)[1] if jax.tree.leaves(state.aux) else state.aux
@@ -185,9 +180,14 @@ class NormalEquationsLevenbergMarquardt(optx.AbstractLeastSquaresSolver):
                            search.low_constant)
         step_size = (factor * state.step_size).astype(dtype)
         kept = jax.tree.map(lambda new, old: jnp.where(accept, new, old),
-                            (state.y_eval, residual, loss, jtj, jtr, aux),
-                            (y, state.residual, state.loss, state.jtj, state.jtr, state.aux))
-        y, residual, loss, jtj, jtr, aux = kept
+                            (state.y_eval, residual, loss, aux),
+                            (y, state.residual, state.loss, state.aux))
+        y, residual, loss, aux = kept
+        # given normal equations are not formed at the point the solve stops at: the state
+        # keeps the last formed ones, whose `jtj` `refine_corners` reads at the end
+        formed = accept if normal_equations is None else accept & ~terminate
+        jtj, jtr = (jnp.where(formed, new, old) for new, old in
+                    ((jtj, state.jtj), (jtr, state.jtr)))
 
         # as optimistix: a vanishing step size means infinite damping (a zero step)
         positive = step_size > jnp.finfo(dtype).eps

@@ -138,7 +138,8 @@ def test_images_of_any_finite_scale_give_the_same_corners_in_float32():
             np.testing.assert_allclose(result.initial_loss, reference.initial_loss, rtol=1e-3)
             if scale < 1e-15:
                 # the loss, but not yet its derivatives, holds at such scales: the solve does not
-                # converge, and the start is kept (it was a success at the start)
+                # converge, and the start is kept (these images once counted as flat, and the
+                # start came back as a success)
                 assert not bool(result.success)
                 np.testing.assert_array_equal(result.corners, start)
                 continue
