@@ -231,9 +231,9 @@ class _Options(eqx.Module):
     loss: AbstractLoss  # its array fields (a loss of the user's) are traced, the rest static
     max_steps: int = eqx.field(static=True)
     min_coverage: float = eqx.field(static=True)
-    prefilter: bool | np.bool_ = eqx.field(static=True)
-    polish: bool | np.bool_ = eqx.field(static=True)
-    wide_basin: bool | np.bool_ = eqx.field(static=True)
+    prefilter: bool = eqx.field(static=True)
+    polish: bool = eqx.field(static=True)
+    wide_basin: bool = eqx.field(static=True)
 
 
 def _level_grid(height: int, width: int, level: int, dtype) -> Array:
@@ -312,8 +312,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     # `wide_basin`: a second path from the start, through one level coarser (when the template
     # allows it); the better of the two, by the loss per covered pixel, goes on. Far starts
     # that the coarsest level alone takes to a wrong minimum are found that way.
-    extra = (options.wide_basin and options.levels >= 2
-             and min(height, width) / 2 ** options.levels >= MIN_LEVEL_SIZE)
+    extra = options.wide_basin  # where it applies (`refine_corners`)
     built = options.levels + extra
 
     # The coarser levels: with `prefilter`, as ECC's gaussFiltSize, of the images lightly blurred,
@@ -545,8 +544,9 @@ def refine_corners(
       level never sees the image blurred before the warp: that blur does not commute with a
       perspective warp, and its optimum would be biased by a fraction of a pixel; `polish` says how
       the finest level is solved instead.
-    - `polish`: the final solve (with `prefilter`). `False` (the default) blurs the warped image
-      in the template's frame (and the template alike) at the finest level: the optimum stays
+    - `polish`: the final solve (with `prefilter`; without it, the value changes nothing).
+      `False` (the default) blurs the warped image in the template's frame (and the template
+      alike) at the finest level: the optimum stays
       exact for any warp (the blur comes after it), and it is not drawn by noise. `True` solves
       the finest level on the unfiltered images: exact and a little faster on clean images, but
       on noisy ones the solve fits the noise, drawn towards half-pixel shifts where bilinear
@@ -650,8 +650,14 @@ def refine_corners(
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
+    prefilter = check_bool(prefilter, "prefilter")
+    # an option that changes nothing is normalised away, so that its values share one compiled
+    # program: `polish` only chooses among prefiltered solves, and `wide_basin` needs a level
+    # coarser than `levels` that keeps a side of `MIN_LEVEL_SIZE`
+    polish = bool(check_bool(polish, "polish") and prefilter)
+    wide_basin = bool(check_bool(wide_basin, "wide_basin") and levels >= 2
+                      and min(height, width) / 2 ** levels >= MIN_LEVEL_SIZE)
     options = _Options(dtype, levels, loss, max_steps,
                        check_real(min_coverage, "min_coverage", low=0, high=1),
-                       check_bool(prefilter, "prefilter"), check_bool(polish, "polish"),
-                       check_bool(wide_basin, "wide_basin"))
+                       bool(prefilter), polish, wide_basin)
     return _refine_jit(t, img, c, m, solver, coarse_solver, options)

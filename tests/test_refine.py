@@ -159,9 +159,10 @@ def test_defaults_find_templates_under_a_flat_occluder():
         assert corner_error(result.corners) < 0.25
 
 
-@pytest.mark.parametrize("polish", [True, False], ids=["polish", "blurred-after-warp"])
-@pytest.mark.parametrize("prefilter", [True, False], ids=["prefilter", "no-prefilter"])
-def test_masked_template_pixels_never_reach_the_loss(polish, prefilter):
+# (`polish` chooses only among prefiltered solves)
+@pytest.mark.parametrize("prefilter, polish", [(True, False), (True, True), (False, False)],
+                         ids=["prefilter-blurred-after-warp", "prefilter-polish", "no-prefilter"])
+def test_masked_template_pixels_never_reach_the_loss(prefilter, polish):
     # whatever a masked-out template pixel holds, no level sees it: every blur of the template
     # and of the warped image is a normalised convolution with the mask, so the result is the
     # same to the bit
@@ -493,6 +494,29 @@ def test_other_least_squares_solver():
     r = refine_corners(TEMPLATE, IMAGE, c0, solver=solver, levels=1)
     assert bool(r.success)
     assert corner_error(r.corners) < 0.02
+
+
+def test_options_that_change_nothing_share_one_compiled_program():
+    # `polish` without `prefilter`, and `wide_basin` with one level (no coarser level to add)
+    compiles = []
+
+    def listener(event, duration, **kwargs):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(kwargs)
+
+    c0 = starts(1, 2.0, seed=4)[0]
+    first = refine_corners(TEMPLATE, IMAGE, c0, levels=1, prefilter=False, polish=False,
+                           wide_basin=True)
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        second = refine_corners(TEMPLATE, IMAGE, c0, levels=1, prefilter=False, polish=True,
+                                wide_basin=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    for a, b in zip(jax.tree.leaves(first), jax.tree.leaves(second), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert bool(first.success) and corner_error(first.corners) < 1e-3
 
 
 def test_default_solver_is_cached_per_dtype_and_tolerances():
