@@ -546,8 +546,8 @@ def refine_corners(
       the finest level is solved instead.
     - `polish`: the final solve (with `prefilter`; without it, the value changes nothing).
       `False` (the default) blurs the warped image in the template's frame (and the template
-      alike) at the finest level: the optimum stays
-      exact for any warp (the blur comes after it), and it is not drawn by noise. `True` solves
+      alike) at the finest level: the optimum stays exact for any warp (the blur comes after
+      it), and it is not drawn by noise. `True` solves
       the finest level on the unfiltered images: exact and a little faster on clean images, but
       on noisy ones the solve fits the noise, drawn towards half-pixel shifts where bilinear
       interpolation averages it (a template cut at an integer position from a noisy image ends
@@ -650,7 +650,7 @@ def refine_corners(
     elif rtol is not None or atol is not None:
         raise ValueError("`rtol`/`atol` configure the default solver; set the tolerances of "
                          "your own `solver` when constructing it")
-    prefilter = check_bool(prefilter, "prefilter")
+    prefilter = bool(check_bool(prefilter, "prefilter"))
     # an option that changes nothing is normalised away, so that its values share one compiled
     # program: `polish` only chooses among prefiltered solves, and `wide_basin` needs a level
     # coarser than `levels` that keeps a side of `MIN_LEVEL_SIZE`
@@ -659,5 +659,5 @@ def refine_corners(
                       and min(height, width) / 2 ** levels >= MIN_LEVEL_SIZE)
     options = _Options(dtype, levels, loss, max_steps,
                        check_real(min_coverage, "min_coverage", low=0, high=1),
-                       bool(prefilter), polish, wide_basin)
+                       prefilter, polish, wide_basin)
     return _refine_jit(t, img, c, m, solver, coarse_solver, options)
