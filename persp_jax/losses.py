@@ -434,12 +434,13 @@ def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Arr
     of it) the derivative it leaves out vanishes to first order, as the derivative of a fit with
     respect to its own optimal parameters does. Their pixels' sums are the plain ones'.
     """
-    stats = statistics(template, warped, mask, valid)
     if robust is None:
-        return stats
+        return statistics(template, warped, mask, valid)
+    # the weight inside the image, the statistics' first entry, kept from the plain statistics
+    inside = _inside(mask, valid)[1]
     # the passes only find the weights, whose derivatives are left out: a loop over constants
     # (reverse-mode autodiff cannot pass through a while loop)
-    fixed = [jax.lax.stop_gradient(a) for a in (template, warped, mask, valid)]
+    fixed = [jax.lax.stop_gradient(a) for a in (template, warped, mask, valid, inside)]
 
     def weight(stats):
         factor = robust.factor(errors(fixed[0], fixed[1], stats))
@@ -447,22 +448,22 @@ def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Arr
         # XLA:CPU would otherwise recompute inside each of the statistics' sums
         return materialised(jnp.sqrt(jnp.mean(jnp.square(factor), axis=-1)))
 
-    plain = jax.lax.stop_gradient(stats)
-
     def unsettled(carry):
-        passes, _, change = carry
-        return (passes < _MOST_REWEIGHTING_PASSES - 1) & (change > _REWEIGHTING_TOLERANCE)
+        estimates, _, change = carry
+        return (estimates < 2) | ((estimates < _MOST_REWEIGHTING_PASSES)
+                                  & (change > _REWEIGHTING_TOLERANCE))
 
     def reweight(carry):
-        passes, w, _ = carry
+        estimates, w, _ = carry
         estimate = statistics(fixed[0], fixed[1], fixed[2] * w, fixed[3])
-        new = weight((plain[0], *estimate[1:]))
-        return passes + 1, new, jnp.max(jnp.abs(new - w))
+        new = weight((fixed[4], *estimate[1:]))
+        return estimates + 1, new, jnp.max(jnp.abs(new - w))
 
-    first = weight(plain)
-    _, w, _ = jax.lax.while_loop(unsettled, reweight,
-                                 (0, first, jnp.asarray(jnp.inf, first.dtype)))
-    return (stats[0], *statistics(template, warped, mask * w, valid)[1:])
+    # the plain estimate is the loop's first (weights 1), not a copy of the statistics before
+    # it: a copy less to compile wherever the loss is evaluated
+    ones = jnp.ones_like(fixed[2])
+    _, w, _ = jax.lax.while_loop(unsettled, reweight, (0, ones, jnp.asarray(jnp.inf, ones.dtype)))
+    return (inside, *statistics(template, warped, mask * w, valid)[1:])
 
 
 class SSD(PixelLoss):
