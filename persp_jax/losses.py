@@ -456,12 +456,12 @@ def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Arr
     def reweight(carry):
         estimates, w, _ = carry
         estimate = statistics(fixed[0], fixed[1], fixed[2] * w, fixed[3])
-        new = weight((fixed[4], *estimate[1:]))
+        new = weight((fixed[4], *estimate[1:])).astype(w.dtype)
         return estimates + 1, new, jnp.max(jnp.abs(new - w))
 
     # the plain estimate is the loop's first (weights 1), not a copy of the statistics before
     # it: a copy less to compile wherever the loss is evaluated
-    ones = jnp.ones_like(fixed[2])
+    ones = jnp.ones(fixed[2].shape, jnp.result_type(*fixed[:4]))
     _, w, _ = jax.lax.while_loop(unsettled, reweight, (0, ones, jnp.asarray(jnp.inf, ones.dtype)))
     return (inside, *statistics(template, warped, mask * w, valid)[1:])
 
@@ -613,7 +613,8 @@ class QuadraticZNCC(_ReweightedLoss):
         q_var = jnp.maximum(kurtosis - 1.0 - jnp.square(skew), 0.0)
         # |E[t'q]| <= sqrt(E[q²]), so |c| <= max over x of x / (x² + ridge): held there against
         # rounding (a nearly flat image's higher moments are mostly rounding)
-        bound = 0.5 / np.sqrt(self.ridge)
+        # a Python float: a NumPy float64 scalar would promote float32 statistics to float64
+        bound = float(0.5 / np.sqrt(self.ridge))
         c = jnp.clip((by_square - skew * corr) / (q_var + self.ridge), -bound, bound)
         # u + c·q = (1 - c·skew)·u + c·(u² - 1), of variance 1 + c² E[q²] (u and q uncorrelated)
         norm = jax.lax.rsqrt(1.0 + jnp.square(c) * q_var)

@@ -8,7 +8,7 @@ import pytest
 import skimage.data
 
 import persp_jax as pj
-from persp_jax.losses import Charbonnier, Huber, as_loss, photometric_residuals
+from persp_jax.losses import LOSSES, ROBUST, Charbonnier, Huber, as_loss, photometric_residuals
 
 rng = np.random.default_rng(0)
 T = jnp.asarray(rng.random((200, 2)))
@@ -26,6 +26,19 @@ def loss_array(t, v, mask, kind, robust):
     return jnp.sum(jnp.square(photometric_residuals(t, v, mask, jnp.ones(len(mask)), loss=kind,
                                                     robust=robust, robust_scale=0.5))
                    ) / jnp.sum(jnp.square(mask))
+
+
+@pytest.mark.parametrize("robust", ROBUST)
+@pytest.mark.parametrize("kind", LOSSES)
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_losses_compute_in_their_inputs_dtype(kind, robust, dtype):
+    # with JAX's 64-bit mode on (these tests run with it): a NumPy float64 constant would promote
+    # float32 statistics, residuals and every solve that uses them to float64
+    assert jax.config.jax_enable_x64
+    t, v, ones = T.astype(dtype), V.astype(dtype), ONES.astype(dtype)
+    loss_object = as_loss(kind, robust)
+    assert all(s.dtype == dtype for s in loss_object.statistics(t, v, ones, ones))
+    assert photometric_residuals(t, v, ones, ones, loss=kind, robust=robust).dtype == dtype
 
 
 def test_ssd_known_value():

@@ -46,7 +46,10 @@ def test_converges_float32(float32_results):
         assert corner_error(c0) > 1.5
         assert corner_error(r.corners) < 1e-3
         assert bool(r.success)
-        assert r.corners.dtype == jnp.float32
+        # every float the refinement returns is float32, with JAX's 64-bit mode on (as in these
+        # tests): a float64 constant in the loss once made its loss, and its finest solve, float64
+        for name in ("corners", "homography", "loss", "initial_loss", "coverage"):
+            assert getattr(r, name).dtype == jnp.float32, name
         assert float(r.loss) <= float(r.initial_loss)
         # 3 levels, the finest one blurred after the warp
         assert r.num_steps.shape == (3,) and np.all(np.asarray(r.num_steps) >= 1)
