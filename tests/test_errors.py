@@ -345,6 +345,19 @@ def test_python_lists_and_integer_arrays_work(fn):
         assert all(np.isfinite(a).all() for a in leaves)
 
 
+@pytest.mark.parametrize("fn", [fn for fn in CALLS if fn not in (
+    "is_degenerate", "is_convex", "check_quad", "check_correspondences")])  # (flags only)
+def test_float32_inputs_give_float32_outputs(fn):
+    # with JAX's 64-bit mode on (as in these tests), a float64 constant anywhere inside would
+    # promote the result (the default loss's did, and the refinement's loss with it)
+    assert jax.config.jax_enable_x64
+    as_float32 = {k: v.astype(np.float32) if isinstance(v, np.ndarray) else v
+                  for k, v in CALLS[fn].items()}
+    floats = [np.asarray(a).dtype for a in jax.tree.leaves(getattr(pj, fn)(**as_float32))
+              if jnp.issubdtype(np.asarray(a).dtype, jnp.floating)]
+    assert floats and all(d == np.float32 for d in floats), floats
+
+
 @pytest.mark.parametrize("dtype", [jnp.float16, jnp.bfloat16, jnp.float32])
 def test_low_precision_and_jax_arrays_work(dtype):
     q = jnp.asarray(QUAD, dtype)
