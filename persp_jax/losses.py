@@ -456,6 +456,7 @@ def _reweighted(statistics, errors, robust: AbstractRobust | None, template: Arr
     def reweight(carry):
         estimates, w, _ = carry
         estimate = statistics(fixed[0], fixed[1], fixed[2] * w, fixed[3])
+        # in the statistics' dtype, which a kernel of one's own may not keep
         new = weight((fixed[4], *estimate[1:])).astype(w.dtype)
         return estimates + 1, new, jnp.max(jnp.abs(new - w))
 

@@ -547,14 +547,14 @@ def refine_corners(
     - `polish`: the final solve (with `prefilter`; without it, the value changes nothing).
       `False` (the default) blurs the warped image in the template's frame (and the template
       alike) at the finest level: the optimum stays exact for any warp (the blur comes after
-      it), and it is not drawn by noise. `True` solves
-      the finest level on the unfiltered images: exact and a little faster on clean images, but
-      on noisy ones the solve fits the noise, drawn towards half-pixel shifts where bilinear
-      interpolation averages it (a template cut at an integer position from a noisy image ends
-      several times further off than with the blur). The default is the one that is right on noisy,
-      compressed photographs, and as exact on clean ones. `True` is the better choice for images
-      that differ by a non-linear tone curve (a gamma) and carry little noise: there the optimum
-      of the blurred comparison moves several times further from the true corners than that of
+      it), and it is not drawn by noise. `True` solves the finest level on the unfiltered
+      images: exact and a little faster on clean images, but on noisy ones the solve fits the
+      noise, drawn towards half-pixel shifts where bilinear interpolation averages it (a
+      template cut at an integer position from a noisy image ends several times further off
+      than with the blur). The default is the one that is right on noisy, compressed
+      photographs, and as exact on clean ones. `True` is the better choice for images that
+      differ by a non-linear tone curve (a gamma) and carry little noise: there the optimum of
+      the blurred comparison moves several times further from the true corners than that of
       the unblurred one.
     - `wide_basin`: a second path from the start, through one level coarser than `levels`
       (when the template keeps a side of `MIN_LEVEL_SIZE` there). Both paths are solved through
