@@ -2,6 +2,9 @@
 
 Everything here looks only at shapes and dtypes, never at values, so it runs once at trace time
 under `jax.jit` and raises readable `ValueError`/`TypeError`s naming the argument.
+
+Every public module imports this one, which installs the guard of `_memory_maps` (a process that
+compiles many programs would otherwise abort at Linux's limit on memory mappings).
 """
 
 from __future__ import annotations
@@ -14,6 +17,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import Array
+
+from ._memory_maps import install as _install_memory_map_guard
+
+_install_memory_map_guard()
 
 _LOW_PRECISION = (jnp.dtype(jnp.float16), jnp.dtype(jnp.bfloat16))
 
