@@ -19,6 +19,7 @@ guard does nothing.
 
 from __future__ import annotations
 
+import sys
 import time
 import warnings
 
@@ -28,6 +29,9 @@ __all__ = ["install", "mapping_count", "mapping_limit"]
 
 _BACKEND_COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 _HIGH_FRACTION = 0.75
+# the modules a compile passes through between the user's call and the listener
+_INTERNAL = frozenset({"jax", "jaxlib", "persp_jax", "equinox", "optimistix", "lineax",
+                       "jaxtyping", "beartype", "contextlib", "functools"})
 
 
 def mapping_limit() -> int | None:
@@ -85,7 +89,17 @@ class _Guard:
             "caches of compiled programs (jax.clear_caches()) so that the next compile does not "
             f"abort the process, leaving {after:,}{still}. Cleared programs compile again when "
             "next called; raising vm.max_map_count (e.g. to 1048576) avoids this",
-            RuntimeWarning, stacklevel=3)
+            RuntimeWarning, stacklevel=_users_frame())
+
+
+def _users_frame() -> int:
+    """The `stacklevel` of the first caller outside JAX, this package and the libraries between
+    them, so that the warning names the user's line (in a notebook, the cell that compiled)."""
+    frame, level = sys._getframe(1), 1  # the frame that calls `warnings.warn`
+    while frame.f_back is not None and \
+            frame.f_globals.get("__name__", "").partition(".")[0] in _INTERNAL:
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 _installed = False

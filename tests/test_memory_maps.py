@@ -34,8 +34,10 @@ GUARDED = textwrap.dedent("""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         h = persp_jax.quad_to_quad(square, quad)
-    messages = [str(w.message) for w in caught if w.category is RuntimeWarning]
+    warned = [w for w in caught if w.category is RuntimeWarning]
+    messages = [str(w.message) for w in warned]
     assert messages and "vm.max_map_count" in messages[0], messages
+    assert warned[0].filename == "<string>", warned[0].filename  # this script's call
     assert "jax.clear_caches()" in messages[0], messages[0]
     before, after = (int(n.replace(",", "")) for n in
                      re.search(r"held ([0-9,]+) .* leaving ([0-9,]+)", messages[0]).groups())
