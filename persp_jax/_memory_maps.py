@@ -52,7 +52,7 @@ def mapping_count() -> int:
 class _Guard:
     """The listeners: `before` runs as a backend compile starts, `after` when it has ended.
 
-    Counting costs about 1.3 µs a mapping (60 ms at 48,000), more than a small program takes to
+    Counting costs about 1.25 µs a mapping (60 ms at 48,000), more than a small program takes to
     compile, so the guard counts again only once the compiles since its last count have taken ten
     times as long as that count did: it adds at most a tenth to the compile time, and the unseen
     compiles in between add a few hundred mappings, far fewer than the quarter of the limit it
