@@ -2,7 +2,7 @@
 
 XLA:CPU loads each compiled program's code as many small objects, three memory mappings each
 (code, read-only data, data): a default 128-px `refine_corners` program adds about 2,900, under
-`jax.grad` or `jax.vmap` about 3,000–3,400. JAX keeps every program it compiled, so a process that
+`jax.vmap` or `jax.grad` about 2,900–3,400. JAX keeps every program it compiled, so a process that
 compiles a few dozen refinement programs (new shapes, options, transformations) reaches
 `vm.max_map_count` (65,530 by default on Linux); the next compile's `mmap` then fails and the
 process aborts without a Python exception ("Fatal Python error: Aborted", a dead notebook
@@ -55,8 +55,8 @@ class _Guard:
     Counting costs about 1.25 µs a mapping (60 ms at 48,000), more than a small program takes to
     compile, so the guard counts again only once the compiles since its last count have taken ten
     times as long as that count did: it adds at most a tenth to the compile time, and the unseen
-    compiles in between add a few hundred mappings, far fewer than the quarter of the limit it
-    keeps free.
+    compiles in between add up to a few thousand mappings, far fewer than the quarter of the
+    limit it keeps free.
     """
 
     def __init__(self, limit: int):
