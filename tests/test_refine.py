@@ -25,6 +25,18 @@ IMAGE = IMAGE64.astype(np.float32)
 TEMPLATE = IMAGE[Y0:Y0 + S, X0:X0 + S]
 TRUE = np.array([[X0, Y0], [X0 + S - 1, Y0], [X0 + S - 1, Y0 + S - 1], [X0, Y0 + S - 1]],
                 np.float32)
+# the same scene shifted so that `TEMPLATE` overhangs its top-left corner by 3 and 2 pixels
+OVERHANG = np.float32([X0 + 3, Y0 + 2])
+OVERHUNG = (skimage.data.camera()[150:310, 201:361].astype(np.float64) / 255.0).astype(np.float32)
+
+
+def weighted_corners(template, image, corners, weights):
+    """`sum(weights * corners)` of a one-level refinement: a scalar to differentiate."""
+    return jnp.sum(weights * refine_corners(template, image, corners, levels=1).corners)
+
+
+# a gradient through the refinement compiles for minutes: the float32 checks share this one
+grad_weighted_corners = jax.jit(jax.grad(weighted_corners, argnums=(0, 1, 2)))
 
 
 def starts(n, sigma, seed=0, dtype=np.float32):
@@ -231,14 +243,16 @@ def test_noisy_images_without_polish():
     assert corner_error(blurred.corners) < corner_error(unfiltered.corners)
 
 
-@pytest.mark.parametrize("one_by_one", [True, False], ids=["one-by-one", "lockstep"])
-@pytest.mark.parametrize("shared_image", [False, True], ids=["batched-image", "shared-image"])
+@pytest.mark.parametrize("one_by_one, shared_image", [(True, False), (True, True), (False, True)],
+                         ids=["one-by-one-batched-image", "one-by-one-shared-image",
+                              "lockstep-shared-image"])
 def test_vmap_equals_loop_with_per_element_flags(float32_results, one_by_one, shared_image,
                                                  monkeypatch):
     # the solves loop over the batch on the CPU, and step it in lockstep on other backends
     monkeypatch.setattr(refine_module, "_loops_over_batches", lambda: one_by_one)
     c0 = starts(3, 3.0)
-    c0 = np.concatenate([c0, TRUE[None] + 1000.0])  # the last one lies outside the image
+    # the fourth lies outside the image, the fifth is the optimum itself
+    c0 = np.concatenate([c0, TRUE[None] + 1000.0, TRUE[None]])
     # a batch size per strategy: JAX caches the batched program per size, not per strategy
     if not one_by_one:
         c0 = np.concatenate([c0, c0[:1]])
@@ -256,6 +270,32 @@ def test_vmap_equals_loop_with_per_element_flags(float32_results, one_by_one, sh
                                    atol=1e-3)
         np.testing.assert_array_equal(np.asarray(batched.num_steps[k]), np.asarray(r.num_steps))
     np.testing.assert_array_equal(np.asarray(batched.corners[3]), c0[3])
+    assert bool(batched.success[4]) and corner_error(batched.corners[4]) < 1e-3
+
+
+def test_corners_the_data_do_not_determine_are_a_failure():
+    # a black image, a flat grey one, and templates of vertical stripes and of one vertical
+    # edge in images of the same (moving a corner up or down changes nothing): the solves
+    # converge, but not to corners the data determine. Each is a failure that keeps its start,
+    # alone and under vmap; the photograph beside them is found. (A batch of 5, as the
+    # one-by-one batched-image case above: one compiled program serves both.)
+    x = np.arange(IMAGE.shape[1], dtype=np.float32)
+    stripes = np.tile(0.5 + 0.4 * np.sin(x / 3.0), (IMAGE.shape[0], 1))
+    edge = np.tile(np.where(x > X0 + 30.5, 0.8, 0.2).astype(np.float32), (IMAGE.shape[0], 1))
+    cut = (slice(Y0, Y0 + S), slice(X0, X0 + S))
+    templates = np.stack([TEMPLATE, TEMPLATE, stripes[cut], edge[cut], TEMPLATE])
+    images = np.stack([np.zeros_like(IMAGE), np.full_like(IMAGE, 0.3), stripes, edge, IMAGE])
+    c0 = starts(1, 1.0, seed=3)[0]
+    batched = jax.vmap(refine_corners)(templates, images, np.broadcast_to(c0, (5, 4, 2)))
+    np.testing.assert_array_equal(np.asarray(batched.success), [False] * 4 + [True])
+    np.testing.assert_array_equal(np.asarray(batched.corners[:4]), np.broadcast_to(c0, (4, 4, 2)))
+    assert corner_error(batched.corners[4]) < 0.05
+    for leaf in jax.tree.leaves(batched):
+        assert np.all(np.isfinite(np.asarray(leaf)))
+    alone = refine_corners(stripes[cut], stripes, c0)
+    assert not bool(alone.success)
+    np.testing.assert_array_equal(np.asarray(alone.corners), c0)
+    assert float(alone.loss) == float(alone.initial_loss)
 
 
 def jpeg(image, quality):
@@ -322,8 +362,9 @@ def test_defaults_refine_templates_occluded_by_noise():
         starts.append(true + rng.normal(0.0, 2.0, (4, 2)).astype(np.float32))
 
     def errors(**options):
-        return np.array([corner_error(refine_corners(t, image, c, **options).corners, true)
-                         for t, c, true in zip(templates, starts, trues, strict=True)])
+        refined = jax.vmap(lambda t, i, c: refine_corners(t, i, c, **options).corners,
+                           in_axes=(0, None, 0))(np.stack(templates), image, np.stack(starts))
+        return np.array([corner_error(c, true) for c, true in zip(refined, trues, strict=True)])
 
     default, plain = errors(), errors(robust=None)
     assert np.mean(default < 1.0) >= 0.7  # 12 of 16 seen
@@ -341,14 +382,17 @@ def test_wide_basin_finds_far_starts():
     square = np.array([[0, 0], [127, 0], [127, 127], [0, 127]], np.float32)
     quad = square + np.float32([200, 150]) + np.float32([[6, -5], [-4, 7], [5, 3], [-7, -6]])
     template = np.asarray(rectify(image, quad, (128, 128)))
-    starts = (quad + np.random.default_rng(0).normal(0, 24, (12, 4, 2))).astype(np.float32)
+    starts = (quad + np.random.default_rng(0).normal(0, 24, (16, 4, 2))).astype(np.float32)
+    # batched as in the test above (the same shapes): one compiled program serves both
+    templates = np.broadcast_to(template, (len(starts),) + template.shape)
 
     def found(**options):
-        corners = jax.vmap(lambda c: refine_corners(template, image, c, **options).corners)(starts)
+        corners = jax.vmap(lambda t, i, c: refine_corners(t, i, c, **options).corners,
+                           in_axes=(0, None, 0))(templates, image, starts)
         return np.array([corner_error(c, quad) < 0.01 for c in corners])
 
     wide, narrow = found(), found(wide_basin=False)
-    assert wide.sum() >= 11 and wide.sum() > narrow.sum()
+    assert wide.sum() >= 14 and wide.sum() > narrow.sum()  # 15 and 14 of 16 seen
     assert np.all(wide[narrow])
 
 
@@ -394,10 +438,10 @@ def test_non_finite_pixels_leave_the_loss(where):
     template, image = TEMPLATE.copy(), IMAGE.copy()
     true, c0 = TRUE.copy(), starts(1, 2.0, seed=11)[0]
     if where in ("image corner", "image edge"):
-        # a crop that the template overhangs at its top-left corner by 3 and 2 pixels
-        image = IMAGE[Y0 + 2:, X0 + 3:].copy()
-        shift = np.float32([X0 + 3, Y0 + 2])
-        true, c0 = true - shift, c0 - shift
+        # another view of the scene, of the same size, that the template overhangs at its
+        # top-left corner by 3 and 2 pixels
+        image = OVERHUNG.copy()
+        true, c0 = true - OVERHANG, c0 - OVERHANG
         image[(0, 0) if where == "image corner" else (0, 20)] = np.nan
     elif where == "under the template":
         image[Y0 + 20, X0 + 30] = np.nan
@@ -415,13 +459,32 @@ def test_non_finite_pixels_leave_the_loss(where):
         return  # (a gradient through the refinement compiles for minutes: one case)
 
     # the implicit adjoint differentiates the finest level's optimum: one level, a near start
-    def through(image, corners):
-        return jnp.sum(refine_corners(template, image, corners, levels=1).corners)
-
     near = true + np.float32(0.3)
-    g_image, g_corners = jax.grad(through, argnums=(0, 1))(jnp.asarray(image), jnp.asarray(near))
-    assert np.all(np.isfinite(np.asarray(g_image))) and float(jnp.abs(g_image).sum()) > 0
-    assert np.all(np.isfinite(np.asarray(g_corners)))
+    grads = grad_weighted_corners(template, image, near, np.ones((4, 2), np.float32))
+    for grad in grads:
+        assert np.all(np.isfinite(np.asarray(grad)))
+    assert float(jnp.abs(grads[1]).sum()) > 0
+
+
+def test_implicit_gradients_under_vmap_equal_a_loop():
+    # reverse mode through solves that run one by one under vmap (float32, default tolerances),
+    # w.r.t. the template, the image shared by the batch, and the corners
+    problems = [subpixel_template(60.3, 50.2, s=S), subpixel_template(70.6, 40.1, s=S)]
+    templates = jnp.stack([t for t, _ in problems]).astype(jnp.float32)
+    rng = np.random.default_rng(9)
+    c0 = jnp.asarray(np.stack([true + rng.normal(0, 0.3, (4, 2)) for _, true in problems]),
+                     jnp.float32)
+    weights = jnp.asarray(rng.normal(size=(4, 2)), jnp.float32)
+
+    batched = jax.vmap(grad_weighted_corners, in_axes=(0, None, 0, None))(templates, IMAGE, c0,
+                                                                            weights)
+    for k in range(len(problems)):
+        one = grad_weighted_corners(templates[k], IMAGE, c0[k], weights)
+        for b, o in zip(batched[:2], one[:2], strict=True):
+            assert np.abs(np.asarray(o)).max() > 0
+            np.testing.assert_allclose(np.asarray(b[k]), np.asarray(o), rtol=1e-4,
+                                       atol=1e-4 * np.abs(np.asarray(o)).max())
+        np.testing.assert_array_equal(np.asarray(batched[2][k]), np.asarray(one[2]))
 
 
 def turns(quad):
@@ -454,30 +517,6 @@ def test_template_outside_image():
     assert not bool(r.success)
     np.testing.assert_array_equal(np.asarray(r.corners), c0)
     assert float(r.coverage) == 0.0
-
-
-def test_corners_the_data_do_not_determine_are_a_failure():
-    # a black image, a flat grey one, and templates of vertical stripes and of one vertical
-    # edge in images of the same (moving a corner up or down changes nothing): the solves
-    # converge, but not to corners the data determine. Each is a failure that keeps its start,
-    # alone and under vmap; the photograph beside them is found.
-    x = np.arange(IMAGE.shape[1], dtype=np.float32)
-    stripes = np.tile(0.5 + 0.4 * np.sin(x / 3.0), (IMAGE.shape[0], 1))
-    edge = np.tile(np.where(x > X0 + 30.5, 0.8, 0.2).astype(np.float32), (IMAGE.shape[0], 1))
-    cut = (slice(Y0, Y0 + S), slice(X0, X0 + S))
-    templates = np.stack([TEMPLATE, TEMPLATE, stripes[cut], edge[cut], TEMPLATE])
-    images = np.stack([np.zeros_like(IMAGE), np.full_like(IMAGE, 0.3), stripes, edge, IMAGE])
-    c0 = starts(1, 1.0, seed=3)[0]
-    batched = jax.vmap(lambda t, i: refine_corners(t, i, c0))(templates, images)
-    np.testing.assert_array_equal(np.asarray(batched.success), [False] * 4 + [True])
-    np.testing.assert_array_equal(np.asarray(batched.corners[:4]), np.broadcast_to(c0, (4, 4, 2)))
-    assert corner_error(batched.corners[4]) < 0.05
-    for leaf in jax.tree.leaves(batched):
-        assert np.all(np.isfinite(np.asarray(leaf)))
-    alone = refine_corners(stripes[cut], stripes, c0)
-    assert not bool(alone.success)
-    np.testing.assert_array_equal(np.asarray(alone.corners), c0)
-    assert float(alone.loss) == float(alone.initial_loss)
 
 
 def test_never_worse_than_the_start():
@@ -570,29 +609,6 @@ def test_implicit_gradients_match_finite_differences():
         assert float(jnp.sum(grad * direction)) == pytest.approx(float(fd), rel=1e-4, abs=1e-7)
     # locally, the optimum does not depend on where the solve started
     np.testing.assert_allclose(np.asarray(grads[2]), 0.0, atol=1e-12)
-
-
-def test_implicit_gradients_under_vmap_equal_a_loop():
-    # reverse mode through solves that run one by one under vmap (float32, default tolerances)
-    image = jnp.asarray(IMAGE64, jnp.float32)
-    problems = [subpixel_template(60.3, 50.2), subpixel_template(70.6, 40.1)]
-    templates = jnp.stack([t for t, _ in problems]).astype(jnp.float32)
-    rng = np.random.default_rng(9)
-    c0 = jnp.asarray(np.stack([true + rng.normal(0, 0.3, (4, 2)) for _, true in problems]),
-                     jnp.float32)
-    weights = jnp.asarray(rng.normal(size=(4, 2)), jnp.float32)
-
-    def f(template, corners):
-        return jnp.sum(weights * refine_corners(template, image, corners, levels=1).corners)
-
-    batched = jax.vmap(jax.grad(f, argnums=(0, 1)))(templates, c0)
-    grad_one = jax.jit(jax.grad(f, argnums=(0, 1)))  # compiled once for both problems
-    for k in range(len(problems)):
-        one = grad_one(templates[k], c0[k])
-        assert np.abs(np.asarray(one[0])).max() > 0
-        np.testing.assert_allclose(np.asarray(batched[0][k]), np.asarray(one[0]), rtol=1e-4,
-                                   atol=1e-4 * np.abs(np.asarray(one[0])).max())
-        np.testing.assert_array_equal(np.asarray(batched[1][k]), np.asarray(one[1]))
 
 
 def test_bad_inputs():

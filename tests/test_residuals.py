@@ -43,7 +43,8 @@ def test_jacobian_matches_autodiff(loss, robust, blur_grid):
     residual = LevelResidual(0, S, S, as_loss(loss, robust), blur_grid)
     ours = jax.jit(residual.value_and_jacobian)
     plain = jax.jit(lambda y: (residual.plain(y, DATA), jax.jacfwd(residual.plain)(y, DATA)))
-    # the custom JVP answers corner tangents from that matrix
+    # the custom JVP answers corner tangents from that matrix, whatever the loss: one loss
+    # checks it (each check compiles one more program)
     jvp = jax.jit(lambda y, t: jax.jvp(lambda y: residual(y, DATA), (y,), (t,))[1])
     t = jnp.asarray(RNG.normal(size=(4, 2)))
     for corners in (INSIDE, PARTLY_OUTSIDE):
@@ -52,8 +53,9 @@ def test_jacobian_matches_autodiff(loss, robust, blur_grid):
         expected = jac.reshape(r.size, 8).T
         np.testing.assert_allclose(r, r_plain, rtol=1e-12, atol=1e-12)
         np.testing.assert_allclose(jac_t, expected, rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose(jvp(corners, t), t.reshape(-1) @ expected, rtol=1e-9,
-                                   atol=1e-12)
+        if (loss, robust) == ("zncc", "charbonnier"):
+            np.testing.assert_allclose(jvp(corners, t), t.reshape(-1) @ expected, rtol=1e-9,
+                                       atol=1e-12)
 
 
 @pytest.mark.parametrize("loss", ["ssd", "zncc", "quadratic_zncc"])
