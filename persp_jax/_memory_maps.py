@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import sys
 import time
+import types
 import warnings
 
 import jax
@@ -89,13 +90,15 @@ class _Guard:
             "caches of compiled programs (jax.clear_caches()) so that the next compile does not "
             f"abort the process, leaving {after:,}{still}. Cleared programs compile again when "
             "next called; raising vm.max_map_count (e.g. to 1048576) avoids this",
-            RuntimeWarning, stacklevel=_users_frame())
+            RuntimeWarning, stacklevel=_users_frame(sys._getframe()))
 
 
-def _users_frame() -> int:
+def _users_frame(frame: types.FrameType) -> int:
     """The `stacklevel` of the first caller outside JAX, this package and the libraries between
-    them, so that the warning names the user's line (in a notebook, the cell that compiled)."""
-    frame, level = sys._getframe(1), 1  # the frame that calls `warnings.warn`
+    them, counted from `frame`, the one that calls `warnings.warn`, so that the warning names the
+    user's line (in a notebook, the cell that compiled). `frame` is passed, not found here: a
+    decorator around this function (jaxtyping's import hook) would add frames above it."""
+    level = 1
     while frame.f_back is not None and \
             frame.f_globals.get("__name__", "").partition(".")[0] in _INTERNAL:
         frame, level = frame.f_back, level + 1

@@ -48,10 +48,16 @@ GUARDED = textwrap.dedent("""
 """)
 
 
+# jaxtyping's import hook (as in this suite) wraps every persp_jax function, the guard's too
+TYPECHECKED = ('import jaxtyping\n'
+               'jaxtyping.install_import_hook("persp_jax", "beartype.beartype")\n')
+
+
 @linux_only
-def test_near_the_limit_the_guard_clears_compiled_programs_and_warns():
-    run = subprocess.run([sys.executable, "-c", GUARDED], capture_output=True, text=True,
-                         timeout=300)
+@pytest.mark.parametrize("prefix", ["", TYPECHECKED], ids=["plain", "type-checked"])
+def test_near_the_limit_the_guard_clears_compiled_programs_and_warns(prefix):
+    run = subprocess.run([sys.executable, "-c", prefix + GUARDED], capture_output=True,
+                         text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().endswith("ok")
 
