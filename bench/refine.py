@@ -18,7 +18,9 @@ grey): the truth is a random quad (a square with every corner moved by up to 8 %
 the template is rendered from it exactly (float64 bilinear); kinds: clean; noise (0.02 on
 template and image independently); intcut (the template cut at an integer position, noise 0.02
 on both); photo (image x0.8 + 0.1, Gaussian blur 0.7 px, noise 0.01, JPEG q75; template JPEG
-q90); gamma (image^0.6); occlusion (20 % of the template replaced by noise). Per cell: ours with
+q90); gamma (image^0.6); occlusion (20 % of the template replaced by noise); shading (the
+image's gain rising from 0.6 to 1.4 across it, a light to one side: about 0.2 across a template;
+noise 0.01 on both). Per cell: ours with
 default options against ECC on the same trials, conv % / median error of the converged trials /
 median ms, then rows for non-default options. Also: first-call compile time per
 configuration, the per-item time of a jitted, vmapped batch of 64 (against ECC one by one on the
@@ -54,7 +56,7 @@ MARGIN = 40
 # The protocol on perspective templates (`bench_protocol`): data kinds, and the non-default
 # options printed beside the defaults for each (the loss before 2026-12-24, then the defaults
 # before 2026-12-17).
-PROTOCOL = ("clean", "noise", "intcut", "photo", "gamma", "occlusion")
+PROTOCOL = ("clean", "noise", "intcut", "photo", "gamma", "occlusion", "shading")
 PROTOCOL_SIGMAS = (1, 2, 4, 8, 16)
 PROTOCOL_OPTIONS = {
     "zncc": {"loss": "zncc"},
@@ -63,6 +65,7 @@ PROTOCOL_OPTIONS = {
     "charbonnier 0.5": {"robust": "charbonnier", "robust_scale": 0.5},
     "robust=None": {"robust": None},
     "wide_basin=False": {"wide_basin": False},
+    "shading=False": {"shading": False},
 }
 
 
@@ -227,6 +230,14 @@ class ProtocolTrial:
             side = int(round(np.sqrt(0.2) * size))
             ox, oy = rng.integers(0, size - side, 2)
             template[oy:oy + side, ox:ox + side] = rng.random((side, side)).astype(np.float32)
+        elif kind == "shading":
+            # a light to one side: the gain grows by 0.5 across the image's width and 0.3
+            # down its height (about 0.2 across a 128-px template), and a little noise
+            xs = np.linspace(0.0, 1.0, w, dtype=np.float32)[None, :]
+            ys = np.linspace(0.0, 1.0, h, dtype=np.float32)[:, None]
+            image = image * (0.6 + 0.5 * xs + 0.3 * ys)
+            template = template + rng.normal(0, 0.01, template.shape).astype(np.float32)
+            image = image + rng.normal(0, 0.01, image.shape).astype(np.float32)
         self.template, self.image = template.astype(np.float32), image.astype(np.float32)
         self.true = true
         self.start = (true + rng.normal(0, sigma, (4, 2))).astype(np.float32)

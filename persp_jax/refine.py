@@ -41,6 +41,7 @@ from ._checks import (
     compute_dtype,
 )
 from ._residuals import LevelResidual, level_data
+from ._shading import shaded_template
 from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
 from .losses import AbstractLoss, AbstractRobust, LossName, RobustName, as_loss, unit_weights
 from .pyramid import (
@@ -81,6 +82,10 @@ _COARSE_NORM = optx.max_norm
 # Rounding leaves a direction the data do not see at ~1e-7 of the largest eigenvalue in float32
 # (~1e-15 in float64); textured photographs give 1e-4 and more.
 _DETERMINED_RATIO = {jnp.dtype(jnp.float32): 1e-6, jnp.dtype(jnp.float64): 1e-12}
+# The fitted shading is taken into the template where it lowers the finest level's loss at its
+# start to this fraction or less, and not where the loss stays above the second (`_shaded`).
+_SHADING_TAKEN = 0.4
+_SHADING_KEPT = 0.7
 
 
 class RefineResult(eqx.Module):
@@ -90,8 +95,8 @@ class RefineResult(eqx.Module):
       whenever `success` is False.
     - `homography`: `(3, 3)`, template pixels -> image pixels, for `corners`.
     - `loss`: the loss of the finest level's solve (level 0; with `polish=False` on the images
-      blurred after the warp) at `corners`; `initial_loss`: at the initial corners. Never
-      `loss > initial_loss`.
+      blurred after the warp; with `shading`, against the shaded template) at `corners`;
+      `initial_loss`: at the initial corners. Never `loss > initial_loss`.
     - `success`: the finest level's solve converged, the result is finite, not worse than the
       start, at least `min_coverage` of the template lies inside the image, and the refined quad
       is convex with the start's orientation (a quad that is not convex puts part of the
@@ -234,6 +239,7 @@ class _Options(eqx.Module):
     prefilter: bool = eqx.field(static=True)
     polish: bool = eqx.field(static=True)
     wide_basin: bool = eqx.field(static=True)
+    shading: bool = eqx.field(static=True)
 
 
 def _level_grid(height: int, width: int, level: int, dtype) -> Array:
@@ -282,6 +288,30 @@ def _fits(residual: LevelResidual, data, quads: Array) -> tuple[Array, Array]:
     losses, coverages = jax.vmap(residual.loss_and_coverage, in_axes=(0, None))(
         to_level(quads, residual.level), data)
     return losses / jnp.maximum(coverages, 1e-12), coverages
+
+
+def _shaded(residual: LevelResidual, data, corners: Array):
+    """`data` of the finest level with the shading of the image at level-0 `corners` (where the
+    finest solve starts) taken into its template (`_shading.shaded_template`), where it explains
+    the errors there: in full where the loss at `corners` falls to `_SHADING_TAKEN` of its value
+    or less, not at all where it stays above `_SHADING_KEPT`, in part between (smoothly). An
+    occluder, or corners a little off on a clean image, make the fit find slopes that explain
+    little; a shading's fall several times over."""
+    # the corners a coarser level found, held fixed in the derivatives: the fit is the data's
+    # function there (and the refined corners still do not depend on the initial ones)
+    corners = jax.lax.stop_gradient(corners)
+    warped, valid = residual.warped(corners, data)
+    template = shaded_template(data.template, warped, data.mask, valid, residual.grid_shape)
+    shaded = level_data(template=template, mask=data.mask, grid=data.grid, image=data.image)
+    before, after = (residual.loss_and_coverage(corners, d)[0] for d in (data, shaded))
+    ratio = jnp.where(before > 0, after / jnp.where(before > 0, before, 1.0), 1.0)
+    # (how much of the correction is taken: a choice, held fixed in the derivatives, as the
+    # robust kernels' weights)
+    s = jax.lax.stop_gradient(jnp.clip((_SHADING_KEPT - ratio)
+                                       / (_SHADING_KEPT - _SHADING_TAKEN), 0.0, 1.0))
+    share = s * s * (3.0 - 2.0 * s)
+    return level_data(template=data.template + share * (template - data.template),
+                      mask=data.mask, grid=data.grid, image=data.image)
 
 
 def _determined(jtj: Array) -> Array:
@@ -418,6 +448,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                 # corners instead when it fits them better
                 fits, _ = _fits(residual, data, jnp.stack([y, corners]))
                 y = jnp.where(jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]), corners, y)
+            if options.shading and k == len(stages) - 1:
+                data = _shaded(residual, data, y)
             y, steps, ok, jtj = solve(residual, data, y, level_solver)
         num_steps.append(steps)
         level_success.append(ok)
@@ -482,6 +514,7 @@ def refine_corners(
     prefilter: bool | np.bool_ = True,
     polish: bool | np.bool_ = False,
     wide_basin: bool | np.bool_ = True,
+    shading: bool | np.bool_ = True,
 ) -> RefineResult:
     """Refine where a template's corners lie in an image, against a photometric loss.
 
@@ -564,6 +597,26 @@ def refine_corners(
       1 px off at the extra level: starts that the coarsest level alone takes to a wrong
       minimum are found this way, for three more solves on the three smallest levels. `False`
       solves each level once. Ignored with `levels=1`.
+    - `shading`: fit the image's illumination change across the template and take it into the
+      template before the finest level's solve. Real views of a plane are lit unevenly (a lamp
+      to one side, vignetting, a screen's falloff): the image then differs from the template by
+      a gain and a bias that vary across it, which neither the ZNCC nor the quadratic map
+      absorbs, and the errors at the true corners are smooth and large where the template is
+      bright. A robust kernel reads them as outliers and its weights follow the shading: the
+      optimum moves, by a fraction of a pixel or more.
+      `True` (the default) fits `v ≈ (g₀ + g₁x + g₂y)·t + (b₀ + b₁x + b₂y) + c·t²` per channel
+      (`x`, `y` the template position, -1 to 1 across it) to the image warped where the coarser
+      levels left the corners, by reweighted least squares (the global gain and bias first, so
+      that an occluder is singled out before the slopes and the curve are fitted), and solves
+      against the template times the fitted relative gain slope plus the bias slope: the
+      shading's variation, the global gain, bias and curve staying the loss's. It is taken in
+      where it explains the errors there: in full where the finest loss at those corners falls
+      to 0.4 of its value or less, not at all above 0.7, in part between (an occluder, or
+      corners a little off on an image that is not shaded, make the fit find slopes that
+      explain little; a shading's loss falls several times over). A channel whose fitted gain
+      `g₀` is under 0.3 (the corners far from a match, or a negative image) is left as it is.
+      The corners of the fit, and the share taken, are held fixed in the derivatives. `False`:
+      the template as it is. Ignored with `levels=1` (no coarser level to fit at).
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 
@@ -652,12 +705,14 @@ def refine_corners(
                          "your own `solver` when constructing it")
     prefilter = bool(check_bool(prefilter, "prefilter"))
     # an option that changes nothing is normalised away, so that its values share one compiled
-    # program: `polish` only chooses among prefiltered solves, and `wide_basin` needs a level
-    # coarser than `levels` that keeps a side of `MIN_LEVEL_SIZE`
+    # program: `polish` only chooses among prefiltered solves, `wide_basin` needs a level
+    # coarser than `levels` that keeps a side of `MIN_LEVEL_SIZE`, and `shading` a level
+    # coarser than the finest
     polish = bool(check_bool(polish, "polish") and prefilter)
     wide_basin = bool(check_bool(wide_basin, "wide_basin") and levels >= 2
                       and min(height, width) / 2 ** levels >= MIN_LEVEL_SIZE)
+    shading = bool(check_bool(shading, "shading") and levels >= 2)
     options = _Options(dtype, levels, loss, max_steps,
                        check_real(min_coverage, "min_coverage", low=0, high=1),
-                       prefilter, polish, wide_basin)
+                       prefilter, polish, wide_basin, shading)
     return _refine_jit(t, img, c, m, solver, coarse_solver, options)

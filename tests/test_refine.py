@@ -108,7 +108,7 @@ def test_occlusion_with_robust_loss():
     occluded = TEMPLATE.copy()
     occluded[:29, :29] = 1.0  # a white patch over 20 % of the template
     c0 = starts(1, 3.0, seed=3)[0]
-    ssd = refine_corners(occluded, IMAGE, c0, loss="ssd", robust=None)
+    ssd = refine_corners(occluded, IMAGE, c0, loss="ssd", robust=None, shading=False)
     # converged (< 1 px; this hard white patch ends near 0.5 px with Charbonnier's, 0.2 px with
     # the default bounded kernel), where plain least squares is pulled many pixels away
     assert corner_error(ssd.corners) > 5.0
