@@ -42,6 +42,7 @@ from ._checks import (
 )
 from ._residuals import LevelResidual, level_data
 from ._shading import shaded_template
+from ._xla import before_reduction
 from .levenberg_marquardt import NormalEquationsLevenbergMarquardt
 from .losses import AbstractLoss, AbstractRobust, LossName, RobustName, as_loss, unit_weights
 from .pyramid import (
@@ -303,7 +304,9 @@ def _shaded(residual: LevelResidual, data, corners: Array):
     warped, valid = residual.warped(corners, data)
     template = shaded_template(data.template, warped, data.mask, valid, residual.grid_shape)
     shaded = level_data(template=template, mask=data.mask, grid=data.grid, image=data.image)
-    before, after = (residual.loss_and_coverage(corners, d)[0] for d in (data, shaded))
+    # the two losses from the one warp (their common normalisation cancels)
+    before, after = (jnp.sum(jnp.square(before_reduction(residual.residuals(warped, valid, d))))
+                     for d in (data, shaded))
     ratio = jnp.where(before > 0, after / jnp.where(before > 0, before, 1.0), 1.0)
     # (how much of the correction is taken: a choice, held fixed in the derivatives, as the
     # robust kernels' weights)
