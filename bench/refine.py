@@ -29,7 +29,8 @@ starts from the identity, so it is given the image rectified by the initial corn
 residual homography is composed back.
 
 Run: python bench/refine.py [--trials 100] [--kornia-trials 3] [--protocol] [--quick]
-(`--quick`: 20 trials, 128 px, σ = 2, 8, 16, the perspective protocol only; `--basin-cost`:
+(`--quick`: 20 trials, 128 px, σ = 2, 8, 16, the perspective protocol only;
+`--protocol-options NAME ...`: only those rows of non-default options; `--basin-cost`:
 only the time `wide_basin` adds near the optimum, with and without it on the same trials)
 """
 
@@ -254,8 +255,8 @@ def converged_summary(errors, times) -> str:
 def bench_protocol(args, rng):
     images = protocol_photographs()
     size = 128
-    names = ["defaults", *PROTOCOL_OPTIONS]
-    configs = [{}, *PROTOCOL_OPTIONS.values()]
+    names = ["defaults", *args.protocol_options]
+    configs = [{}, *(PROTOCOL_OPTIONS[name] for name in args.protocol_options)]
     # compiled before timing: one program per image shape and configuration
     for image in images:
         warm = ProtocolTrial(rng, [image], size, 1.0, "clean")
@@ -394,6 +395,10 @@ def main():
     parser.add_argument("--protocol-kinds", nargs="+", default=list(PROTOCOL), choices=PROTOCOL)
     parser.add_argument("--protocol-sigmas", type=float, nargs="+",
                         default=list(PROTOCOL_SIGMAS))
+    parser.add_argument("--protocol-options", nargs="*", default=list(PROTOCOL_OPTIONS),
+                        choices=PROTOCOL_OPTIONS, metavar="NAME",
+                        help="the protocol's rows of non-default options (default: all of "
+                        f"{', '.join(PROTOCOL_OPTIONS)})")
     parser.add_argument("--quick", action="store_true",
                         help="the perspective protocol only, 20 trials, σ = 2, 8, 16")
     parser.add_argument("--basin-cost", action="store_true",
