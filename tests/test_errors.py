@@ -252,6 +252,7 @@ def test_template_corners_dtype(bad):
     ("min_coverage", None), ("robust_scale", 0.0), ("robust_scale", "big"),
     ("robust_scale", np.ones(2)),
     ("prefilter", "yes"), ("prefilter", None), ("polish", 1), ("wide_basin", "yes"),
+    ("shading", "no"),
     ("solver", "lm"), ("solver", object()), ("solver", optx.LevenbergMarquardt),
     ("loss", "l1"), ("robust", "cauchy"),
 ])

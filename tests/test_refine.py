@@ -126,16 +126,20 @@ def test_flat_inputs_give_finite_losses_and_gradients_in_float32():
              (np.full_like(TEMPLATE, np.nan), IMAGE, ones)]
     start = jnp.asarray(starts(1, 1.0, seed=2)[0])
 
+    # (w.r.t. the template too: through the finest level's shading fit, whose share is nil
+    # here but whose derivatives are still formed)
     @jax.jit
     def loss_and_gradient(template, image, mask, corners):
         return jax.value_and_grad(
-            lambda c: refine_corners(template, image, c, mask=mask).loss)(corners)
+            lambda t, c: refine_corners(t, image, c, mask=mask).loss,
+            argnums=(0, 1))(template, corners)
 
     with jax.enable_x64(False):
         for template, image, mask in cases:
-            value, gradient = loss_and_gradient(template, image, mask, start)
+            value, gradients = loss_and_gradient(template, image, mask, start)
             assert np.isfinite(float(value))
-            assert np.all(np.isfinite(np.asarray(gradient)))
+            for gradient in gradients:
+                assert np.all(np.isfinite(np.asarray(gradient)))
 
 
 def test_images_of_any_finite_scale_give_the_same_corners_in_float32():
@@ -539,7 +543,8 @@ def test_other_least_squares_solver():
 
 
 def test_options_that_change_nothing_share_one_compiled_program():
-    # `polish` without `prefilter`, and `wide_basin` with one level (no coarser level to add)
+    # `polish` without `prefilter`, and `wide_basin` and `shading` with one level (no coarser
+    # level to add, or to fit the shading at)
     compiles = []
 
     def listener(event, duration, **kwargs):
@@ -548,11 +553,11 @@ def test_options_that_change_nothing_share_one_compiled_program():
 
     c0 = starts(1, 2.0, seed=4)[0]
     first = refine_corners(TEMPLATE, IMAGE, c0, levels=1, prefilter=False, polish=False,
-                           wide_basin=True)
+                           wide_basin=True, shading=True)
     jax.monitoring.register_event_duration_secs_listener(listener)
     try:
         second = refine_corners(TEMPLATE, IMAGE, c0, levels=1, prefilter=False, polish=True,
-                                wide_basin=False)
+                                wide_basin=False, shading=False)
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
     assert compiles == []
