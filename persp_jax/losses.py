@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import math
 from collections.abc import Sequence
 from typing import ClassVar, Literal, get_args
 
@@ -132,6 +133,46 @@ class AbstractRobust(eqx.Module):
         return jnp.where(tiny, 1.0, self(safe) / safe)
 
 
+def _signed(e: Array, magnitude: Array) -> Array:
+    """`sign(e) · magnitude`, as a choice (the product's derivative is 0 · inf at an infinite
+    `magnitude`)."""
+    return jnp.where(e < 0, -magnitude, magnitude)
+
+
+def _large(a: Array) -> tuple[Array, Array, Array]:
+    """Whether `|a|` is so large that `1 + a²` is `a²` to working precision (beyond
+    `2/sqrt(eps)`, the relative difference is under `eps/8`), then `a` where it is not (else 0)
+    and `|a|` where it is (else 1): double where, so that each of a kernel's two forms sees only
+    inputs it is finite at. Beyond that the kernels take their asymptotic forms: `a²` overflows
+    float32 beyond 1.8e19, and `(1 + a²)^-1.5` in the derivatives underflows beyond 1e12."""
+    large = jnp.abs(a) > float(2.0 / np.sqrt(jnp.finfo(a.dtype).eps))
+    return large, jnp.where(large, 0.0, a), jnp.where(large, jnp.abs(a), 1.0)
+
+
+def _hypot1(a: Array) -> Array:
+    """`sqrt(1 + a²)` for any `a`, infinite included, with the formula's derivatives."""
+    large, small_a, large_a = _large(a)
+    return jnp.where(large, large_a, jnp.sqrt(1.0 + jnp.square(small_a)))
+
+
+@jax.custom_jvp
+def _over_hypot1(a: Array) -> Array:
+    """`a / sqrt(1 + a²)` for any `a`: for large `|a|`, `sign(a) (1 - 1/(2a²))` (`a / |a|` is
+    NaN at an infinite `a`)."""
+    large, small_a, large_a = _large(a)
+    return jnp.where(large, _signed(a, 1.0 - 0.5 * jnp.square(1.0 / large_a)),
+                     small_a / _hypot1(small_a))
+
+
+@_over_hypot1.defjvp
+def _over_hypot1_jvp(primals, tangents):
+    # (1 + a²)^-1.5 in closed form: the derivative of the quotient, 1/h - a²/h³, cancels to a
+    # relative error of eps·a² (half the value in float32 at a = 2000)
+    (a,), (t,) = primals, tangents
+    inverse = 1.0 / _hypot1(a)
+    return _over_hypot1(a), t * inverse * jnp.square(inverse)
+
+
 class Charbonnier(AbstractRobust):
     """`ρ(e) = ε² (sqrt(1 + (e/ε)²) - 1)`: quadratic near 0, linear beyond `ε`, smooth everywhere.
     """
@@ -139,12 +180,24 @@ class Charbonnier(AbstractRobust):
     scale: float = eqx.field(default=0.02, static=True, converter=_number)
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
-        return e * self.factor(e)
+        # ψ = ε a sqrt(2 / (1 + sqrt(1 + a²))), a = e/ε; for large |a| the same with
+        # sqrt(1 + a²) = |a|, as ε sqrt(2 (|a| - 1 + 1/(1 + |a|))) (sqrt of a² / (1 + |a|)):
+        # infinite at an infinite error, never inf · 0
+        # (the latter as sqrt(2ε) sqrt(|e| - ε + ε/(1 + |a|)), finite where e/ε overflows)
+        large, small_a, large_a = _large(e / self.scale)
+        near = self.scale * small_a * jnp.sqrt(2.0 / (1.0 + _hypot1(small_a)))
+        far_e = jnp.where(large, jnp.abs(e), self.scale)
+        far = math.sqrt(2.0 * self.scale) * jnp.sqrt(far_e - self.scale
+                                                    + self.scale / (1.0 + large_a))
+        return jnp.where(large, _signed(e, far), near)
 
     def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
-        # 2ρ/e² = 2 / (1 + sqrt(1 + s)), s = (e/ε)²: no division by e anywhere
-        s = jnp.square(e / self.scale)
-        return jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + s)))
+        # 2ρ/e² = 2 / (1 + sqrt(1 + a²)): no division by e; for large |a|, 2ε / (ε + |e|)
+        # (finite where e/ε overflows)
+        large, small_a, _ = _large(e / self.scale)
+        far = math.sqrt(2.0 * self.scale) * jax.lax.rsqrt(self.scale + jnp.where(
+            large, jnp.abs(e), 1.0))
+        return jnp.where(large, far, jnp.sqrt(2.0 / (1.0 + _hypot1(small_a))))
 
 
 class Huber(AbstractRobust):
@@ -153,14 +206,24 @@ class Huber(AbstractRobust):
     scale: float = eqx.field(default=0.02, static=True, converter=_number)
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
-        return e * self.factor(e)
+        # ψ = e inside, sign(e) sqrt(2ε (|e| - ε/2)) outside, as sqrt(2ε) sqrt(|e| - ε/2): no
+        # product that overflows, or that is inf · 0 in the derivative at an infinite error
+        outside, a, _ = self._outside(e)
+        return jnp.where(outside, _signed(e, math.sqrt(2.0 * self.scale)
+                                          * jnp.sqrt(a - 0.5 * self.scale)), e)
 
     def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
-        # 2ρ/e² = 1 inside, (2ε|e| - ε²)/e² outside (there e² > ε² > 0: double where)
-        a = jnp.abs(e)
-        outside = a > self.scale
-        e2 = jnp.where(outside, jnp.square(e), 1.0)
-        return jnp.sqrt(jnp.where(outside, (2.0 * self.scale * a - self.scale ** 2) / e2, 1.0))
+        # 2ρ/e² = 1 inside, (2ε|e| - ε²)/e² = r (2 - r) outside: no square of e, which
+        # overflows, and √r as √ε/√|e| (r itself underflows to 0 at the largest errors)
+        outside, a, r = self._outside(e)
+        return jnp.where(outside, jnp.sqrt(self.scale * (2.0 - r)) * jax.lax.rsqrt(a), 1.0)
+
+    def _outside(self, e: Array) -> tuple[Array, Array, Array]:
+        """Whether `|e| > ε`, then `|e|` there (else `ε`: double where, `r` and `√|e|` are
+        finite at `e = 0`) and `r = ε / |e|`."""
+        outside = jnp.abs(e) > self.scale
+        a = jnp.where(outside, jnp.abs(e), self.scale)
+        return outside, a, self.scale / a
 
 
 class GemanMcClure(AbstractRobust):
@@ -176,10 +239,13 @@ class GemanMcClure(AbstractRobust):
     convex: ClassVar[bool] = False
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
-        return e * self.factor(e)
+        return self.scale * _over_hypot1(e / self.scale)
 
     def factor(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
-        return jax.lax.rsqrt(1.0 + jnp.square(e / self.scale))
+        # 1 / sqrt(1 + a²); for large |a|, ε / |e| (finite where e/ε overflows)
+        large, small_a, _ = _large(e / self.scale)
+        return jnp.where(large, self.scale / jnp.where(large, jnp.abs(e), 1.0),
+                         1.0 / _hypot1(small_a))
 
 
 _ROBUST_KERNELS = {"geman_mcclure": GemanMcClure, "charbonnier": Charbonnier, "huber": Huber}
@@ -267,8 +333,9 @@ def _shift_and_scale(values: Array, weights: Array) -> tuple[Array, Array]:
     `shift` is the weighted mean of a strided subset of the values (an offset, `image + 1000`,
     or values whose weighted part sits far from the rest, as a template partly outside the
     image, would otherwise cancel the variance away; where the subset weighs nothing, its plain
-    mean), `scale` the power of two nearest their largest deviation from it (squares of values
-    near 1e20, or 1e-25, would overflow or underflow float32). Both are constants to the
+    mean), `scale` the power of two nearest their largest deviation from it, or, where they do
+    not deviate (a flat subset), nearest the shift itself (squares of values near 1e20, or
+    1e-25, would overflow or underflow float32). Both are constants to the
     derivatives (the moments do not depend on them).
     Finite for any finite values, up to float32's largest.
     """
@@ -281,12 +348,24 @@ def _shift_and_scale(values: Array, weights: Array) -> tuple[Array, Array]:
     # would overflow
     shift = jnp.sum(jnp.where(counted, (w / jnp.sum(w)) * subset, 0.0), axis=0)
     largest = jnp.max(jnp.where(counted, jnp.abs(subset - shift), 0.0), axis=0)
-    # (a flat subset, or one that overflows: no scaling); the exponent kept where the scale's
-    # reciprocal is a normal number (XLA may divide by the scale as a product with it, and a
-    # subnormal one is flushed to 0)
-    usable = (largest > 0) & jnp.isfinite(largest)
-    exponent = jnp.clip(jnp.round(jnp.log2(jnp.where(usable, largest, 1.0))), -125.0, 125.0)
-    return shift, jnp.exp2(exponent)
+    return shift, _power_of_two(jnp.where(largest > 0, largest, jnp.abs(shift)))
+
+
+def _power_of_two(x: Array) -> Array:
+    """The power of two nearest `x > 0`, 1 where `x` is 0 or not finite (no scaling); the
+    exponent kept where its reciprocal is a normal number (XLA may divide by it as a product with
+    the reciprocal, and a subnormal one is flushed to 0)."""
+    usable = (x > 0) & jnp.isfinite(x)
+    return jnp.exp2(jnp.clip(jnp.round(jnp.log2(jnp.where(usable, x, 1.0))), -125.0, 125.0))
+
+
+def _standardised(values: Array, mean: Array, std: Array) -> Array:
+    """`(values - mean) / std`, both divided by a power of two near `std` first (a constant to
+    the derivatives, and exact): the quotient's derivative w.r.t. `std`, `-(values - mean)/std²`,
+    would underflow `std²` to 0 and read inf for standard deviations under 1e-19 in float32
+    (images of values near 1e-20, which the statistics' scaling handles)."""
+    unit = _power_of_two(jax.lax.stop_gradient(std))
+    return ((values - mean) / unit) / (std / unit)
 
 
 def _variance_floor(mean_square: Array, shift: Array, scale: Array) -> Array:
@@ -480,7 +559,7 @@ class SSD(PixelLoss):
     def errors(self, template: Float[Array, "N C"], warped: Float[Array, "N C"],
                statistics: tuple[Array, ...], template_stats: tuple[Array, Array]
                ) -> Float[Array, "N C"]:
-        return (warped - template) / template_stats[1]
+        return _standardised(warped, template, template_stats[1])
 
 
 class _ReweightedLoss(PixelLoss):
@@ -531,7 +610,7 @@ class ZNCC(_ReweightedLoss):
     @staticmethod
     def _errors(template: Array, warped: Array, statistics: tuple[Array, ...]) -> Array:
         t_mean, t_std, v_mean, v_std = statistics[1:]
-        return (warped - v_mean) / v_std - (template - t_mean) / t_std
+        return _standardised(warped, v_mean, v_std) - _standardised(template, t_mean, t_std)
 
 
 class QuadraticZNCC(_ReweightedLoss):
@@ -625,8 +704,8 @@ class QuadraticZNCC(_ReweightedLoss):
     @staticmethod
     def _errors(template: Array, warped: Array, statistics: tuple[Array, ...]) -> Array:
         v_mean, v_std, t_mean, t_std, b, c = statistics[1:]
-        u = (warped - v_mean) / v_std
-        return b * u + c * (jnp.square(u) - 1.0) - (template - t_mean) / t_std
+        u = _standardised(warped, v_mean, v_std)
+        return b * u + c * (jnp.square(u) - 1.0) - _standardised(template, t_mean, t_std)
 
 
 _LOSSES = {"ssd": SSD, "zncc": ZNCC, "quadratic_zncc": QuadraticZNCC}

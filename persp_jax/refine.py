@@ -131,14 +131,15 @@ def _loops_over_batches() -> bool:
 # optimistix needs a global function without a closure: no run-time type-checking wrapper
 @typing.no_type_check
 def _solve_per_item(inputs):
-    """optimistix's primal solve (`inputs`: its inputs, then its function and its while loop).
+    """optimistix's primal solve (`inputs`: its inputs, then its function, the rewrite function
+    of `_through_determined` and its while loop).
 
     Under `jax.vmap` on one CPU device it loops over the batch (`lax.map`), where a batched
     solve would step every item until the slowest one converges (several times the average
     number of steps), and each batched step costs more per item than an unbatched one.
     On a GPU (whose parallelism is across the batch) or several devices it stays batched.
     """
-    *inputs, primal_fn, while_loop = inputs
+    *inputs, primal_fn, _, while_loop = inputs  # (`_through_determined`'s rewrite function)
     dynamic, static = eqx.partition((*inputs, while_loop), eqx.is_array)
     out_static = []  # the solution's non-array leaves, the same at every trace
 
@@ -172,12 +173,44 @@ def _solve_per_item(inputs):
 
 class _PerItemImplicitAdjoint(optx.ImplicitAdjoint):
     """`optimistix.ImplicitAdjoint` (gradients by the implicit function theorem) whose solve
-    runs item by item under `jax.vmap` on one CPU device (`_solve_per_item`)."""
+    runs item by item under `jax.vmap` on one CPU device (`_solve_per_item`), and whose
+    derivatives pass through a determined optimum only (`_through_determined`)."""
 
     def apply(self, primal_fn, rewrite_fn, inputs, tags):
-        # optimistix wants a global primal function: the solver's own goes in with the inputs,
-        # after those that `rewrite_fn` reads
-        return super().apply(_solve_per_item, rewrite_fn, inputs + (primal_fn,), tags)
+        # optimistix wants global functions: the solver's own go in with the inputs, after
+        # those that `rewrite_fn` reads
+        return super().apply(_solve_per_item, _through_determined,
+                             inputs + (primal_fn, rewrite_fn), tags)
+
+
+@typing.no_type_check  # (a global function for optimistix, as `_solve_per_item`)
+def _through_determined(root, residual, inputs):
+    """optimistix's optimality condition `F(y, θ) = 0` (`rewrite_fn`, what the implicit function
+    theorem differentiates) where the solve converged to a finite optimum that the data
+    determine (`_determined` of its normal matrix, the test `refine_corners`' success makes);
+    elsewhere `y - y*`, with the data and the residual's arrays `θ` constants to it: no
+    derivative passes through such an optimum. There it is no differentiable function of the
+    data (the theorem needs `∂F/∂y` invertible), and on a flat image `F`'s derivatives overflow:
+    0 · inf would make every gradient NaN, even where the refinement fails and keeps its start,
+    whose result does not depend on the optimum.
+
+    `residual`: the solve's other outputs (its step count, result, final state, ...); the
+    default solver's state holds the normal matrix, which another solver's is formed for."""
+    _, result, state, *_ = residual
+    fn, _, _, args = inputs[:4]
+    rewrite_fn = inputs[-2]  # (then optimistix's while loop)
+    jtj = getattr(state, "jtj", None)
+    if jtj is None:
+        jtj = fn.normal_equations(*jax.lax.stop_gradient((root, args)))[1]
+    through = jax.lax.stop_gradient(jnp.all(jnp.isfinite(root))
+                                    & (result == optx.RESULTS.successful) & _determined(jtj))
+
+    def held(a):  # a constant to the derivatives where they do not pass (double where)
+        return jnp.where(through, a, jax.lax.stop_gradient(a)) if eqx.is_inexact_array(a) else a
+
+    condition = rewrite_fn(root, residual, jax.tree.map(held, inputs))
+    return jax.tree.map(lambda f, y: jnp.where(through, f, y - jax.lax.stop_gradient(y)),
+                        condition, root)
 
 
 class _FiniteSVD(lx.SVD):
@@ -642,8 +675,8 @@ def refine_corners(
     **Dtypes:** computed in the promoted dtype of the inputs (integer images: the default float
     dtype; float16/bfloat16: float32), which is also the result's. The built-in losses do not
     change with a common scale of template and image: in float32 the same corners are found
-    for values up to float32's largest (3.4e38) and down to about 1e-18 (below, the normalised
-    errors' derivatives underflow: the solve does not converge and the start is kept).
+    for values up to float32's largest (3.4e38) and down to about 1e-30 (below, values near
+    float32's smallest normal number, 1.2e-38, lose their precision, and are flushed to 0).
 
     **Batches:** under `jax.vmap`, when JAX runs on a single CPU device, every level's solve
     loops over the batch, each item taking its own number of steps; on a GPU or several
@@ -654,7 +687,11 @@ def refine_corners(
     `image`, `corners` and `mask` go through optimistix's `ImplicitAdjoint` (the implicit
     function theorem at the finest level's optimum): no backpropagation through the iterations.
     The refined corners do not depend on the initial ones locally (zero gradient), except where
-    the initial corners are returned.
+    the initial corners are returned. No derivative passes through an optimum that the solve did
+    not reach, or that the data do not determine (the test of `success`; a flat image, a
+    template of one straight edge): there the implicit function theorem does not apply, and the
+    refinement keeps its start, so the derivatives are those of the start and of
+    `initial_loss`, finite.
     """
     t, t_shape = _as_image(template, "template")
     img, img_shape = _as_image(image, "image")

@@ -36,6 +36,13 @@ def _no_persistent_cache(monkeypatch):
     monkeypatch.setenv("PERSP_JAX_NO_CACHE", "1")
 
 
+def _environment(**variables) -> dict[str, str]:
+    """This process's environment for a subprocess of the CLI's, on the CPU, without the test
+    session's compilation cache (`conftest.py`): the CLI's own cache is under test."""
+    inherited = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    return {**inherited, "JAX_PLATFORMS": "cpu", **variables}
+
+
 def _run(capsys, *argv):
     # As the `persp-jax` process runs: JAX's default float32 mode (the session enables x64).
     with jax.enable_x64(False):
@@ -357,7 +364,7 @@ def test_installed_entry_point(workdir, files):
     beside = Path(sys.executable).with_name("persp-jax")
     exe = str(beside) if beside.exists() else shutil.which("persp-jax")
     assert exe, "the `persp-jax` entry point is not installed: pip install -e ."
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    env = _environment()
     bad = subprocess.run([exe, "rectify", str(files["rgb"]), "--corners", "1,1 2,2 3,3 4,4", "-o",
                           str(workdir / "bad.png")], capture_output=True, text=True, env=env,
                          timeout=120)
@@ -377,7 +384,7 @@ def test_runs_with_runtime_dependencies_only(workdir, files):
         "sys.exit(code)"
     )
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
-                         env={**os.environ, "JAX_PLATFORMS": "cpu"}, timeout=120)
+                         env=_environment(), timeout=120)
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip().splitlines()[-1] == "[]"
     assert Image.open(workdir / "r.png").mode == "RGB"
@@ -479,7 +486,7 @@ ENTRY = "import sys; from persp_jax.cli import main; sys.exit(main())"
 
 
 def _start(*argv, env=None, **kwargs):
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PERSP_JAX_NO_CACHE": "1", **(env or {})}
+    env = _environment(**{"PERSP_JAX_NO_CACHE": "1", **(env or {})})
     return subprocess.Popen([sys.executable, "-c", ENTRY, *map(str, argv)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kwargs)
 

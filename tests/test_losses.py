@@ -285,6 +285,56 @@ def test_geman_mcclure_known_values_and_bound():
     assert np.all(np.isfinite(np.asarray(jax.vmap(jax.grad(pj.GemanMcClure(scale)))(e))))
 
 
+def _kernel_reference(kind, e, scale):
+    """ψ(e) and ψ'(e) in float64 NumPy, in forms that neither cancel nor overflow there."""
+    a = e / scale
+    h = np.hypot(1.0, a)
+    if kind is pj.GemanMcClure:
+        return scale * a / h, h ** -3.0
+    if kind is pj.Charbonnier:
+        return scale * a * np.sqrt(2.0 / (1.0 + h)), np.sqrt((1.0 + h) / 2.0) / h
+    far = np.abs(e) > scale
+    psi = np.where(far, np.sign(e) * np.sqrt(2.0 * scale * np.maximum(np.abs(e) - scale / 2, 0)),
+                   e)
+    return psi, np.where(far, np.sqrt(scale / (2.0 * np.maximum(np.abs(e) - scale / 2, 1e-300))),
+                         1.0)
+
+
+@pytest.mark.parametrize("scale", [1e-6, 0.02, 0.5, 1e6])
+@pytest.mark.parametrize("kind", [pj.GemanMcClure, pj.Charbonnier, pj.Huber])
+def test_robust_kernels_and_their_derivatives_at_any_error_in_float32(kind, scale):
+    # from 0 to float32's largest: the kernels once squared the error, which overflows beyond
+    # 1.8e19 (ψ read 0, its derivative NaN), and Geman–McClure's derivative cancelled to half
+    # its value at 2000 scales
+    e = np.array([0.0, 1e-30, 1e-8, 0.3, 1.0, 2.0, 40.0, 2e3, 1e5, 1e10]) * scale
+    e = np.concatenate([e, [1e15, 1e20, 1e30, 3e38]])
+    e = np.concatenate([e, -e]).astype(np.float32).astype(np.float64)
+    kernel = kind(scale)
+    with jax.enable_x64(False):
+        x = jnp.asarray(e, jnp.float32)
+        psi = np.asarray(kernel(x), np.float64)
+        slope = np.asarray(jax.vmap(jax.grad(kernel))(x), np.float64)
+        factor = np.asarray(kernel.factor(x), np.float64)
+        factor_slope = np.asarray(jax.vmap(jax.grad(kernel.factor))(x))
+    psi_ref, slope_ref = _kernel_reference(kind, e, scale)
+    np.testing.assert_allclose(psi, psi_ref, rtol=2e-6, atol=1e-37)
+    np.testing.assert_allclose(slope, slope_ref, rtol=1e-4, atol=1e-30)
+    nonzero = e != 0
+    np.testing.assert_allclose(factor[nonzero], psi_ref[nonzero] / e[nonzero], rtol=2e-6,
+                               atol=1e-37)
+    assert np.all(np.isfinite(factor_slope))
+    # an infinite error (an SSD whose values overflowed): the bounded kernel's limit, the others
+    # infinite, and finite derivatives
+    with jax.enable_x64(False):
+        inf = jnp.float32(np.inf)
+        limit = float(kernel(inf))
+        assert limit == (np.float32(scale) if kind is pj.GemanMcClure else np.inf)
+        assert float(kernel(-inf)) == -limit
+        assert float(kernel.factor(inf)) == 0.0
+        for f in (kernel, kernel.factor):
+            assert np.isfinite(float(jax.grad(f)(inf)))
+
+
 def test_a_kernel_of_your_own_gets_its_factor_from_psi():
     # `factor` = ψ(e)/e, 1 at 0 with a finite derivative there, for a kernel that only gives ψ
     class Cauchy(pj.AbstractRobust):
@@ -376,6 +426,45 @@ def test_degenerate_patches_have_finite_values_and_gradients_in_float32(kind, ro
             assert np.isfinite(float(value)), case
             for g in grads:
                 assert np.all(np.isfinite(np.asarray(g))), case
+
+
+@pytest.mark.parametrize("robust", [None, "geman_mcclure"])
+@pytest.mark.parametrize("kind", ["zncc", "quadratic_zncc"])
+def test_normalised_losses_derivatives_at_any_scale_in_float32(kind, robust):
+    # the normalised losses do not change with a scale s of both patches, so their derivatives
+    # w.r.t. the values scale as 1/s; they were inf or NaN for values near 1e-20 (the quotient's
+    # derivative squared a standard deviation under 1e-19, which underflowed), and for flat
+    # patches there and near 1e30
+    t64, v64 = np.asarray(T[:, :1]), np.asarray(V[:, :1]) * 0.5 + 0.5 * np.asarray(T[:, :1])
+    weights = jnp.asarray(np.random.default_rng(1).uniform(-1, 1, T.shape[0]), jnp.float32)
+
+    @jax.jit
+    def value_and_grads(t, v):
+        return jax.value_and_grad(lambda t, v: jnp.sum(weights * photometric_residuals(
+            t, v, ONES.astype(jnp.float32), ONES.astype(jnp.float32), loss=kind,
+            robust=robust)), argnums=(0, 1))(t, v)
+
+    with jax.enable_x64(False):
+        reference, (t_ref, v_ref) = value_and_grads(*(jnp.asarray(a, jnp.float32)
+                                                       for a in (t64, v64)))
+        for s in (1e-30, 1e-20, 1e-10, 1e10, 1e20, 1e30, 3e38):
+            value, (t_grad, v_grad) = value_and_grads(jnp.asarray(t64 * s, jnp.float32),
+                                                      jnp.asarray(v64 * s, jnp.float32))
+            np.testing.assert_allclose(value, reference, rtol=1e-4, err_msg=s)
+            assert np.all(np.isfinite(np.asarray(t_grad))) and np.all(np.isfinite(v_grad))
+            if s > 1e30:
+                continue  # (derivatives of order 1/s, under float32's smallest normal number)
+            np.testing.assert_allclose(np.asarray(t_grad, np.float64) * s, t_ref, rtol=2e-3,
+                                       atol=2e-3 * float(jnp.max(jnp.abs(t_ref))), err_msg=s)
+            np.testing.assert_allclose(np.asarray(v_grad, np.float64) * s, v_ref, rtol=2e-3,
+                                       atol=2e-3 * float(jnp.max(jnp.abs(v_ref))), err_msg=s)
+        for s in (1e-30, 1e-20, 1e-10, 1e10, 1e20, 1e30, 3e38):
+            for level in (0.0, s):  # a flat image patch
+                value, grads = value_and_grads(jnp.asarray(t64 * s, jnp.float32),
+                                               jnp.full(v64.shape, level, jnp.float32))
+                assert np.isfinite(float(value)), (s, level)
+                for g in grads:
+                    assert np.all(np.isfinite(np.asarray(g))), (s, level)
 
 
 @pytest.mark.parametrize("kind", ["ssd", "zncc", "quadratic_zncc"])

@@ -119,24 +119,30 @@ def test_occlusion_with_robust_loss():
 
 
 def test_flat_inputs_give_finite_losses_and_gradients_in_float32():
-    # a black image, a template wholly masked out (or NaN, which counts as masked), with the
-    # default loss in float32: the loss's variances sit at their floor there
+    # flat images (black, grey, of values near 1e-20), a template wholly masked out (or NaN,
+    # which counts as masked), with the default loss in float32: the loss's variances sit at
+    # their floor there, the solve's optimum is not determined, and the refinement fails. The
+    # derivatives of the loss and corners w.r.t. every input stay finite: none passes through
+    # the undetermined optimum, whose own derivatives overflow (they were NaN)
     ones = np.ones((S, S), np.float32)
-    cases = [(TEMPLATE, np.zeros_like(IMAGE), ones), (TEMPLATE, IMAGE, 0 * ones),
+    cases = [(TEMPLATE, np.zeros_like(IMAGE), ones), (TEMPLATE, np.full_like(IMAGE, 0.5), ones),
+             (TEMPLATE, np.full_like(IMAGE, 1e-20), ones), (TEMPLATE, IMAGE, 0 * ones),
              (np.full_like(TEMPLATE, np.nan), IMAGE, ones)]
     start = jnp.asarray(starts(1, 1.0, seed=2)[0])
+    weights = jnp.asarray(np.random.default_rng(3).normal(size=(4, 2)), jnp.float32)
 
-    # (w.r.t. the template too: through the finest level's shading fit, whose share is nil
-    # here but whose derivatives are still formed)
-    @jax.jit
-    def loss_and_gradient(template, image, mask, corners):
-        return jax.value_and_grad(
-            lambda t, c: refine_corners(t, image, c, mask=mask).loss,
-            argnums=(0, 1))(template, corners)
+    def loss_and_corners(template, image, corners, mask):
+        result = refine_corners(template, image, corners, mask=mask)
+        return result.loss + jnp.sum(weights * result.corners), result.success
 
+    # (w.r.t. the template and the image too: through the finest level's shading fit, whose
+    # share is nil here but whose derivatives are still formed)
+    loss_and_gradient = jax.jit(jax.value_and_grad(loss_and_corners, argnums=(0, 1, 2),
+                                                   has_aux=True))
     with jax.enable_x64(False):
         for template, image, mask in cases:
-            value, gradients = loss_and_gradient(template, image, mask, start)
+            (value, success), gradients = loss_and_gradient(template, image, start, mask)
+            assert not bool(success)
             assert np.isfinite(float(value))
             for gradient in gradients:
                 assert np.all(np.isfinite(np.asarray(gradient)))
@@ -150,19 +156,23 @@ def test_images_of_any_finite_scale_give_the_same_corners_in_float32():
     with jax.enable_x64(False):
         reference = refine(TEMPLATE, IMAGE, start)
         assert bool(reference.success) and corner_error(reference.corners) < 0.01
-        for scale in (1e-20, 1e-10, 1e20, 1e37, 1e38, np.finfo(np.float32).max):
+        for scale in (1e-38, 1e-30, 1e-25, 1e-20, 1e-10, 1e20, 1e37, 1e38,
+                      np.finfo(np.float32).max):
             result = refine(TEMPLATE * np.float32(scale), IMAGE * np.float32(scale), start)
             fields = jax.tree.leaves(result)
             assert all(np.all(np.isfinite(np.asarray(f))) for f in fields), scale
-            np.testing.assert_allclose(result.initial_loss, reference.initial_loss, rtol=1e-3)
-            if scale < 1e-15:
-                # the loss, but not yet its derivatives, holds at such scales: the solve does not
-                # converge, and the start is kept (these images once counted as flat, and the
-                # start came back as a success)
-                assert not bool(result.success)
-                np.testing.assert_array_equal(result.corners, start)
-                continue
-            assert bool(result.success), scale
+            if scale < 1e-35:
+                # most values below float32's smallest normal number (1.2e-38), flushed to 0:
+                # a failure, which keeps the start, or the same corners
+                if not bool(result.success):
+                    np.testing.assert_array_equal(result.corners, start)
+                    continue
+            else:
+                # (down to 1e-18 once: the normalised errors' derivatives underflowed, and the
+                # solve did not converge)
+                np.testing.assert_allclose(result.initial_loss, reference.initial_loss,
+                                           rtol=1e-3)
+                assert bool(result.success), scale
             np.testing.assert_allclose(result.corners, reference.corners, atol=5e-3)
 
 
@@ -551,6 +561,9 @@ def test_options_that_change_nothing_share_one_compiled_program():
         if event == "/jax/core/compile/backend_compile_duration":
             compiles.append(kwargs)
 
+    # the memory-map guard clears the caches when this process holds many compiled programs:
+    # were it to fire inside the first call, the second would compile again
+    jax.clear_caches()
     c0 = starts(1, 2.0, seed=4)[0]
     first = refine_corners(TEMPLATE, IMAGE, c0, levels=1, prefilter=False, polish=False,
                            wide_basin=True, shading=True)
