@@ -425,6 +425,14 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
     def solve(residual, data, y, level_solver):
         """One level's solve from level-0 corners `y`: the new corners (level 0), its step
         count, success and, with the default solver, its last normal matrix (else None)."""
+        # Constants to the derivatives: the start (the optimum does not depend on it), and a
+        # coarser level's data, whose optimum is only the finest level's start. So no
+        # derivative of a coarser solve is traced: a gradient compiles in far less time.
+        y = jax.lax.stop_gradient(y)
+        if residual.level > 0:
+            residual, data = jax.tree.map(
+                lambda a: jax.lax.stop_gradient(a) if eqx.is_inexact_array(a) else a,
+                (residual, data))
         # the residual's own normal equations, for the solver that steps from them
         solver_options = ({"normal_equations": residual.normal_equations}
                           if isinstance(level_solver, NormalEquationsLevenbergMarquardt) else None)
