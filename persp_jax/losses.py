@@ -181,9 +181,8 @@ class Charbonnier(AbstractRobust):
 
     def __call__(self, e: Float[Array, "*shape"]) -> Float[Array, "*shape"]:
         # ψ = ε a sqrt(2 / (1 + sqrt(1 + a²))), a = e/ε; for large |a| the same with
-        # sqrt(1 + a²) = |a|, as ε sqrt(2 (|a| - 1 + 1/(1 + |a|))) (sqrt of a² / (1 + |a|)):
-        # infinite at an infinite error, never inf · 0
-        # (the latter as sqrt(2ε) sqrt(|e| - ε + ε/(1 + |a|)), finite where e/ε overflows)
+        # sqrt(1 + a²) = |a|, written sqrt(2ε) sqrt(|e| - ε + ε/(1 + |a|)): finite where e/ε
+        # overflows, infinite at an infinite error, never inf · 0
         large, small_a, large_a = _large(e / self.scale)
         near = self.scale * small_a * jnp.sqrt(2.0 / (1.0 + _hypot1(small_a)))
         far_e = jnp.where(large, jnp.abs(e), self.scale)

@@ -3,10 +3,10 @@
 - float64 is enabled so the float64 reference paths can run; tests of float32 behaviour create
   float32 arrays explicitly.
 - JAX's persistent compilation cache is on, in a directory of this session's (removed at its
-  end): the test processes (pytest-xdist's workers), the notebooks' kernels and the CLI's
-  subprocesses compile many of the same programs, and a program the memory-map guard cleared
-  is read back instead of compiled again. Compiled programs are cached by their whole
-  computation, so no test sees another's results.
+  end): the test processes (pytest-xdist's workers) and the notebooks' kernels compile many of
+  the same programs, and a program the memory-map guard cleared is read back instead of
+  compiled again. Compiled programs are cached by their whole computation, so no test sees
+  another's results. (The CLI's subprocesses run without it: their own cache is under test.)
 - The package's jaxtyping annotations are checked at every call (`--jaxtyping-packages` in the
   pytest options), except in the tests that expect an exception (`pytest.raises` in their source,
   or the `user_errors` marker): they pass bad input on purpose and check the readable error that
