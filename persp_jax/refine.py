@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import functools
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Literal, SupportsIndex
 
 import equinox as eqx
@@ -131,15 +131,16 @@ def _loops_over_batches() -> bool:
 # optimistix needs a global function without a closure: no run-time type-checking wrapper
 @typing.no_type_check
 def _solve_per_item(inputs):
-    """optimistix's primal solve (`inputs`: its inputs, then its function, the rewrite function
-    of `_through_determined` and its while loop).
+    """optimistix's primal solve (`inputs`: its inputs, then the level's normal equations, its
+    function, the rewrite function of `_through_determined` and its while loop).
 
     Under `jax.vmap` on one CPU device it loops over the batch (`lax.map`), where a batched
     solve would step every item until the slowest one converges (several times the average
     number of steps), and each batched step costs more per item than an unbatched one.
     On a GPU (whose parallelism is across the batch) or several devices it stays batched.
     """
-    *inputs, primal_fn, _, while_loop = inputs  # (`_through_determined`'s rewrite function)
+    # (then the normal equations and the rewrite function that `_through_determined` reads)
+    *inputs, _, primal_fn, _, while_loop = inputs
     dynamic, static = eqx.partition((*inputs, while_loop), eqx.is_array)
     out_static = []  # the solution's non-array leaves, the same at every trace
 
@@ -174,13 +175,19 @@ def _solve_per_item(inputs):
 class _PerItemImplicitAdjoint(optx.ImplicitAdjoint):
     """`optimistix.ImplicitAdjoint` (gradients by the implicit function theorem) whose solve
     runs item by item under `jax.vmap` on one CPU device (`_solve_per_item`), and whose
-    derivatives pass through a determined optimum only (`_through_determined`)."""
+    derivatives pass through a determined optimum only (`_through_determined`).
+
+    `normal_equations`: the level residual's (`LevelResidual.normal_equations`), which forms the
+    normal matrix at the optimum for a solver whose state holds none (optimistix's solvers, whose
+    `fn` is their own wrapper of the residual)."""
+
+    normal_equations: Callable[..., tuple[Array, Array, Array]] | None = None
 
     def apply(self, primal_fn, rewrite_fn, inputs, tags):
         # optimistix wants global functions: the solver's own go in with the inputs, after
         # those that `rewrite_fn` reads
         return super().apply(_solve_per_item, _through_determined,
-                             inputs + (primal_fn, rewrite_fn), tags)
+                             inputs + (self.normal_equations, primal_fn, rewrite_fn), tags)
 
 
 @typing.no_type_check  # (a global function for optimistix, as `_solve_per_item`)
@@ -195,13 +202,14 @@ def _through_determined(root, residual, inputs):
     whose result does not depend on the optimum.
 
     `residual`: the solve's other outputs (its step count, result, final state, ...); the
-    default solver's state holds the normal matrix, which another solver's is formed for."""
+    default solver's state holds the normal matrix, which another solver's is formed for by the
+    level's normal equations (the adjoint's)."""
     _, result, state, *_ = residual
-    fn, _, _, args = inputs[:4]
-    rewrite_fn = inputs[-2]  # (then optimistix's while loop)
+    args = inputs[3]
+    normal_equations, _, rewrite_fn = inputs[-4:-1]  # (then optimistix's while loop)
     jtj = getattr(state, "jtj", None)
     if jtj is None:
-        jtj = fn.normal_equations(*jax.lax.stop_gradient((root, args)))[1]
+        jtj = normal_equations(*jax.lax.stop_gradient((root, args)))[1]
     through = jax.lax.stop_gradient(jnp.all(jnp.isfinite(root))
                                     & (result == optx.RESULTS.successful) & _determined(jtj))
 
@@ -407,7 +415,6 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         # the warp, in the template's frame, as the template's (exact for any warp).
         stages[-1] = (0, _normalised(lambda x: [blur(x)], template, mask)[0], image, mask,
                       (height, width))
-    adjoint = _PerItemImplicitAdjoint(linear_solver=_FiniteSVD())
 
     def problem(stage):
         """The residual and data of one level's solve."""
@@ -436,6 +443,8 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         # the residual's own normal equations, for the solver that steps from them
         solver_options = ({"normal_equations": residual.normal_equations}
                           if isinstance(level_solver, NormalEquationsLevenbergMarquardt) else None)
+        adjoint = _PerItemImplicitAdjoint(linear_solver=_FiniteSVD(),
+                                          normal_equations=residual.normal_equations)
         sol = optx.least_squares(residual, level_solver, to_level(y, residual.level), args=data,
                                  options=solver_options, max_steps=options.max_steps,
                                  throw=False, adjoint=adjoint)

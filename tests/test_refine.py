@@ -628,6 +628,19 @@ def test_implicit_gradients_match_finite_differences():
     # locally, the optimum does not depend on where the solve started
     np.testing.assert_allclose(np.asarray(grads[2]), 0.0, atol=1e-12)
 
+    # the same derivatives through another solver's optimum, whose state holds no normal matrix
+    # (the adjoint forms it to tell that the data determine the optimum; it once raised there)
+    solver = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12)
+
+    def through_solver(template, image, corners):
+        r = refine_corners(template, image, corners, levels=1, solver=solver, max_steps=100)
+        return jnp.sum(weights * r.corners)
+
+    for grad, other in zip(grads, jax.grad(through_solver, argnums=(0, 1, 2))(template, image, c0),
+                           strict=True):
+        np.testing.assert_allclose(np.asarray(other), np.asarray(grad), rtol=1e-8,
+                                   atol=1e-10 * float(jnp.abs(grad).max()) + 1e-12)
+
 
 def test_bad_inputs():
     c0 = TRUE
