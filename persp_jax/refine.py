@@ -334,11 +334,12 @@ def _fits(residual: LevelResidual, data, quads: Array) -> tuple[Array, Array]:
 
 def _shaded(residual: LevelResidual, data, corners: Array):
     """`data` of the finest level with the shading of the image at level-0 `corners` (where the
-    finest solve starts) taken into its template (`_shading.shaded_template`), where it explains
-    the errors there: in full where the loss at `corners` falls to `_SHADING_TAKEN` of its value
-    or less, not at all where it stays above `_SHADING_KEPT`, in part between (smoothly). An
-    occluder, or corners a little off on a clean image, make the fit find slopes that explain
-    little; a shading's fall several times over."""
+    finest solve starts) taken into its template (`_shading.shaded_template`), and the share
+    taken `()` in `[0, 1]`. It is taken where it explains the errors there: in full where the
+    loss at `corners` falls to `_SHADING_TAKEN` of its value or less, not at all where it stays
+    above `_SHADING_KEPT`, in part between (smoothly). An occluder, or corners a little off on
+    a clean image, make the fit find slopes that explain little; a shading's fall several
+    times over."""
     # the corners a coarser level found, held fixed in the derivatives: the fit is the data's
     # function there (and the refined corners still do not depend on the initial ones)
     corners = jax.lax.stop_gradient(corners)
@@ -355,7 +356,30 @@ def _shaded(residual: LevelResidual, data, corners: Array):
                                        / (_SHADING_KEPT - _SHADING_TAKEN), 0.0, 1.0))
     share = s * s * (3.0 - 2.0 * s)
     return level_data(template=data.template + share * (template - data.template),
-                      mask=data.mask, grid=data.grid, image=data.image)
+                      mask=data.mask, grid=data.grid, image=data.image), share
+
+
+def _solved_with_shading(residual: LevelResidual, data, corners: Array, solve):
+    """Where the finest solve starts, and its data: `corners` and `_shaded` data there, or, where
+    that fit takes in any shading, where a first solve with it ends and the shading fitted
+    again there. The coarser levels' losses have no term for a shading, so their corners are
+    off by a fraction of a pixel under one, and the fit made there takes in only part of it
+    (the optimum staying as far off); fitted again near the optimum it takes it in. The first
+    solve is a constant to the derivatives (as the corners of every fit). `solve(residual,
+    data, y)`: the first solve; its step count is returned `()`."""
+    shaded, share = _shaded(residual, data, corners)
+
+    def again(corners):
+        constant = jax.tree.map(
+            lambda a: jax.lax.stop_gradient(a) if eqx.is_inexact_array(a) else a,
+            (residual, shaded))
+        first, steps, *_ = solve(*constant, corners)
+        return first, _shaded(residual, data, first)[0], steps
+
+    def kept(corners):
+        return corners, shaded, jnp.zeros((), int)  # (the default integer, as the step count)
+
+    return jax.lax.cond(share > 0, again, kept, corners)
 
 
 def _determined(jtj: Array) -> Array:
@@ -501,9 +525,14 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
                 # corners instead when it fits them better
                 fits, _ = _fits(residual, data, jnp.stack([y, corners]))
                 y = jnp.where(jnp.isfinite(fits[1]) & ~(fits[0] <= fits[1]), corners, y)
+            pre_steps = 0
             if options.shading and k == len(stages) - 1:
-                data = _shaded(residual, data, y)
+                # (the first solve only brings the corners near the optimum: as a coarser one)
+                first_solver = solver if coarse_solver is None else coarse_solver
+                y, data, pre_steps = _solved_with_shading(
+                    residual, data, y, functools.partial(solve, level_solver=first_solver))
             y, steps, ok, jtj = solve(residual, data, y, level_solver)
+            steps = steps + pre_steps
         num_steps.append(steps)
         level_success.append(ok)
 
@@ -668,8 +697,14 @@ def refine_corners(
       corners a little off on an image that is not shaded, make the fit find slopes that
       explain little; a shading's loss falls several times over). A channel whose fitted gain
       `g₀` is under 0.3 (the corners far from a match, or a negative image) is left as it is.
-      The corners of the fit, and the share taken, are held fixed in the derivatives. `False`:
-      the template as it is. Ignored with `levels=1` (no coarser level to fit at).
+      The coarser levels' losses have no term for a shading, so under one their corners are
+      off by a fraction of a pixel, where the fit takes in only part of it: where it takes in
+      any, the finest level is solved once with it (to the coarser levels' tolerances, with the
+      default solver), the shading fitted again where that solve ends, and the finest level
+      solved from there (its `num_steps` counts both solves, each
+      of at most `max_steps`). The corners of the fits, the share taken and the first solve are
+      held fixed in the derivatives. `False`: the template as it is. Ignored with `levels=1`
+      (no coarser level to fit at).
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 

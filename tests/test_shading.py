@@ -167,10 +167,27 @@ def test_defaults_find_a_perspective_template_under_shading():
     xs = np.linspace(0.0, 1.0, image.shape[1], dtype=np.float32)[None, :]
     shaded_image = image * (0.7 + 0.6 * xs) + rng.normal(0, 0.01, image.shape).astype(np.float32)
     start = quad + rng.normal(0.0, 3.0, (4, 2)).astype(np.float32)
-    with_shading = refine_corners(template, shaded_image, start)
-    without = refine_corners(template, shaded_image, start, shading=False)
-    error = [float(np.mean(np.linalg.norm(np.asarray(r.corners) - quad, axis=-1)))
-             for r in (with_shading, without)]
-    assert bool(with_shading.success)
-    assert error[0] < 0.05
-    assert error[0] < 0.5 * error[1]
+    result = refine_corners(template, shaded_image, start)
+    assert bool(result.success)
+    assert float(np.mean(np.linalg.norm(np.asarray(result.corners) - quad, axis=-1))) < 0.05
+
+
+def test_a_shading_the_coarser_levels_miss_is_fitted_again_near_the_optimum():
+    # a 64-px perspective template of camera() and a view whose gain rises by a quarter across
+    # it, no noise: the coarser levels' losses have no term for a shading and leave the corners
+    # 0.3-0.6 px off, where the fit takes in only part of it, and the finest solve ended as far
+    # off. Fitted again where a first finest solve ends, the shading is taken in
+    image = (skimage.data.camera()[100:260, 150:310] / 255.0).astype(np.float32)
+    square = np.float32([[48, 48], [111, 48], [111, 111], [48, 111]])
+    xs = np.linspace(0.0, 1.0, image.shape[1], dtype=np.float32)[None, :]
+    shaded_image = image * (0.7 + 0.6 * xs)
+    for seed in (10, 11):
+        rng = np.random.default_rng(seed)
+        quad = square + rng.normal(0, 2.0, (4, 2)).astype(np.float32)
+        template = np.asarray(rectify(image, quad, (64, 64)))
+        start = quad + rng.normal(0.0, 3.0, (4, 2)).astype(np.float32)
+        error = [float(np.mean(np.linalg.norm(np.asarray(r.corners) - quad, axis=-1)))
+                 for r in (refine_corners(template, shaded_image, start),
+                           refine_corners(template, shaded_image, start, shading=False))]
+        assert error[0] < 0.15, (seed, error)
+        assert error[0] < 0.3 * error[1], (seed, error)
