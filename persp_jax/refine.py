@@ -359,6 +359,12 @@ def _shaded(residual: LevelResidual, data, corners: Array):
                       mask=data.mask, grid=data.grid, image=data.image), share
 
 
+def _constants(tree):
+    """`tree` with its inexact arrays constants to the derivatives (`lax.stop_gradient`)."""
+    return jax.tree.map(lambda a: jax.lax.stop_gradient(a) if eqx.is_inexact_array(a) else a,
+                        tree)
+
+
 def _solved_with_shading(residual: LevelResidual, data, corners: Array, solve):
     """Where the finest solve starts, and its data: `corners` and `_shaded` data there, or, where
     that fit takes in any shading, where a first solve with it ends and the shading fitted
@@ -370,10 +376,7 @@ def _solved_with_shading(residual: LevelResidual, data, corners: Array, solve):
     shaded, share = _shaded(residual, data, corners)
 
     def again(corners):
-        constant = jax.tree.map(
-            lambda a: jax.lax.stop_gradient(a) if eqx.is_inexact_array(a) else a,
-            (residual, shaded))
-        first, steps, *_ = solve(*constant, corners)
+        first, steps, *_ = solve(*_constants((residual, shaded)), corners)
         return first, _shaded(residual, data, first)[0], steps
 
     def kept(corners):
@@ -461,9 +464,7 @@ def _refine(template, image, corners, mask, solver, coarse_solver, options: _Opt
         # derivative of a coarser solve is traced: a gradient compiles in far less time.
         y = jax.lax.stop_gradient(y)
         if residual.level > 0:
-            residual, data = jax.tree.map(
-                lambda a: jax.lax.stop_gradient(a) if eqx.is_inexact_array(a) else a,
-                (residual, data))
+            residual, data = _constants((residual, data))
         # the residual's own normal equations, for the solver that steps from them
         solver_options = ({"normal_equations": residual.normal_equations}
                           if isinstance(level_solver, NormalEquationsLevenbergMarquardt) else None)
@@ -701,10 +702,10 @@ def refine_corners(
       off by a fraction of a pixel, where the fit takes in only part of it: where it takes in
       any, the finest level is solved once with it (to the coarser levels' tolerances, with the
       default solver), the shading fitted again where that solve ends, and the finest level
-      solved from there (its `num_steps` counts both solves, each
-      of at most `max_steps`). The corners of the fits, the share taken and the first solve are
-      held fixed in the derivatives. `False`: the template as it is. Ignored with `levels=1`
-      (no coarser level to fit at).
+      solved from there (its `num_steps` counts both solves, each of at most `max_steps`). The
+      corners of the fits, the share taken and the first solve are held fixed in the
+      derivatives. `False`: the template as it is. Ignored with `levels=1` (no coarser level to
+      fit at).
     - `max_steps`: per level. `min_coverage`: the fraction of the template that must lie inside
       the image at the result for it to count as a success.
 

@@ -167,9 +167,13 @@ def test_defaults_find_a_perspective_template_under_shading():
     xs = np.linspace(0.0, 1.0, image.shape[1], dtype=np.float32)[None, :]
     shaded_image = image * (0.7 + 0.6 * xs) + rng.normal(0, 0.01, image.shape).astype(np.float32)
     start = quad + rng.normal(0.0, 3.0, (4, 2)).astype(np.float32)
-    result = refine_corners(template, shaded_image, start)
-    assert bool(result.success)
-    assert float(np.mean(np.linalg.norm(np.asarray(result.corners) - quad, axis=-1))) < 0.05
+    with_shading = refine_corners(template, shaded_image, start)
+    without = refine_corners(template, shaded_image, start, shading=False)
+    error = [float(np.mean(np.linalg.norm(np.asarray(r.corners) - quad, axis=-1)))
+             for r in (with_shading, without)]
+    assert bool(with_shading.success)
+    assert error[0] < 0.05
+    assert error[0] < 0.5 * error[1]
 
 
 def test_a_shading_the_coarser_levels_miss_is_fitted_again_near_the_optimum():
